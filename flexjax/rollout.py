@@ -1,0 +1,253 @@
+"""Closed-loop rollouts: a controller step and `substeps` plant steps per `lax.scan` step.
+
+`rollout` runs one rollout. `rollout_batch` runs B of them; any of its inputs may carry a
+leading batch axis of size B (name them in `batched`), the others are shared. Inside, the
+batch axis is moved last and the per-rollout step is vmapped over it: every elementwise
+loop then runs over B contiguous values (a batch-first layout runs over r = 5 and is
+about 2× slower). The public API keeps the batch axis first, so a batch can be sharded
+over devices along axis 0 with `jax.sharding.NamedSharding`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Iterable
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from flexjax._pytree import pytree_dataclass
+from flexjax.constants import ModelConstants
+from flexjax.control.base import Controller, Measurement
+from flexjax.drive import Drive
+from flexjax.plant import (
+    PlantState,
+    StepCoefficients,
+    actuator_force,
+    patch_deflection,
+    plant_step,
+    sensor_voltages,
+    step_coefficients,
+)
+
+__all__ = ["TraceStep", "record_trace", "record_nothing", "measure", "rollout", "rollout_batch", "RolloutResult"]
+
+Record = Callable[[ModelConstants, PlantState, Measurement, Array, Any], Any]
+
+
+@pytree_dataclass
+class TraceStep:
+    """What `record_trace` keeps at each control sample."""
+
+    q: Array  # (3, r)
+    q_dot: Array  # (3, r)
+    v_sensor: Array  # (3, m)
+    v_act: Array  # (3, m) held from this sample to the next (after saturation)
+    w_patch: Array  # (3, m)
+
+
+def record_trace(constants, state, measurement, v_act, controller_state) -> TraceStep:
+    return TraceStep(
+        q=state.q,
+        q_dot=state.q_dot,
+        v_sensor=measurement.v_sensor,
+        v_act=v_act,
+        w_patch=patch_deflection(constants, state.q),
+    )
+
+
+def record_nothing(constants, state, measurement, v_act, controller_state) -> None:
+    return None
+
+
+@pytree_dataclass
+class RolloutResult:
+    state: PlantState  # at the end of the run
+    controller_state: Any
+    recorded: Any  # `record`'s pytree with a leading axis of N_c samples
+
+
+def measure(constants: ModelConstants, state: PlantState, t: Array) -> Measurement:
+    return Measurement(
+        t=t,
+        v_sensor=sensor_voltages(constants, state.q),
+        v_sensor_rate=sensor_voltages(constants, state.q_dot),
+        q=state.q,
+        q_dot=state.q_dot,
+    )
+
+
+def _sample_step(
+    controller: Controller,
+    record: Record,
+    constants: ModelConstants,
+    coefficients: StepCoefficients,
+    controller_params: Any,
+    carry: tuple[PlantState, Any],
+    drive: Drive,  # (substeps, ...) of this control period
+    t: Array,
+):
+    state, controller_state = carry
+    measurement = measure(constants, state, t)
+    v_cmd, controller_state = controller(controller_params, controller_state, measurement)
+    v_act = jnp.clip(v_cmd, -constants.v_saturation, constants.v_saturation)
+    force_per_mass = actuator_force(constants, v_act) / constants.modal_mass
+
+    def substep(s: PlantState, d: Drive) -> tuple[PlantState, None]:
+        return plant_step(coefficients, s, force_per_mass, d.dq, d.dv, d.beta_d_sq, constants.dt), None
+
+    if constants.substeps == 1:
+        next_state, _ = substep(state, jax.tree.map(lambda x: x[0], drive))
+    else:
+        next_state, _ = jax.lax.scan(substep, state, drive)
+    out = record(constants, state, measurement, v_act, controller_state)
+    return (next_state, controller_state), out
+
+
+def _by_sample(drive: Drive, substeps: int) -> Drive:
+    """(N, ...) → (N_c, substeps, ...)."""
+    return jax.tree.map(lambda x: x.reshape(x.shape[0] // substeps, substeps, *x.shape[1:]), drive)
+
+
+def _sample_times(constants: ModelConstants, n_samples: int, dtype) -> Array:
+    return jnp.arange(n_samples, dtype=dtype) * (constants.dt * constants.substeps)
+
+
+def rollout(
+    constants: ModelConstants,
+    drive: Drive,
+    controller: Controller,
+    controller_params: Any = None,
+    controller_state: Any = None,
+    initial_state: PlantState | None = None,
+    record: Record = record_trace,
+    unroll: int = 1,
+) -> RolloutResult:
+    """One closed-loop rollout over the whole `drive` (N plant steps, N_c = N / substeps
+    control samples). `controller` and `record` must be hashable functions when jitted
+    (pass them as static arguments)."""
+    state = PlantState.zeros(constants) if initial_state is None else initial_state
+    coefficients = step_coefficients(constants)
+    xs = _by_sample(drive, constants.substeps)
+    n_samples = drive.dq.shape[0] // constants.substeps
+    times = _sample_times(constants, n_samples, constants.omega.dtype)
+
+    def body(carry, x):
+        d, t = x
+        return _sample_step(controller, record, constants, coefficients, controller_params, carry, d, t)
+
+    (state, controller_state), recorded = jax.lax.scan(
+        body, (state, controller_state), (xs, times), unroll=unroll
+    )
+    return RolloutResult(state=state, controller_state=controller_state, recorded=recorded)
+
+
+_BATCHABLE = ("constants", "drive", "controller_params", "controller_state", "initial_state")
+
+
+def _batch_size(named: dict[str, Any], batched: Iterable[str]) -> int:
+    sizes = {}
+    for name in batched:
+        leaves = jax.tree.leaves(named[name])
+        if not leaves:
+            raise ValueError(f"{name!r} is named in batched but has no arrays")
+        for leaf in leaves:
+            if jnp.ndim(leaf) == 0:
+                raise ValueError(f"{name!r} is named in batched but holds a scalar leaf")
+            sizes.setdefault(jnp.shape(leaf)[0], name)
+    if len(sizes) != 1:
+        raise ValueError(f"batched inputs disagree on the batch size: {sizes}")
+    return next(iter(sizes))
+
+
+def _to_last(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), tree)
+
+
+def _to_first(tree: Any) -> Any:
+    return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), tree)
+
+
+def rollout_batch(
+    constants: ModelConstants,
+    drive: Drive,
+    controller: Controller,
+    controller_params: Any = None,
+    controller_state: Any = None,
+    initial_state: PlantState | None = None,
+    record: Record = record_trace,
+    batched: Iterable[str] = ("initial_state",),
+    unroll: int = 1,
+) -> RolloutResult:
+    """B rollouts in one scan. Inputs named in `batched` (a subset of "constants",
+    "drive", "controller_params", "controller_state", "initial_state") have a leading
+    axis of B; the others are shared by all rollouts. Results have a leading axis of B
+    (`recorded`: (B, N_c, ...))."""
+    batched = tuple(batched)
+    unknown = set(batched) - set(_BATCHABLE)
+    if unknown:
+        raise ValueError(f"cannot batch {sorted(unknown)}; choose among {_BATCHABLE}")
+    if initial_state is None:
+        if "initial_state" in batched:
+            raise ValueError("initial_state is named in batched but is None")
+        initial_state = PlantState.zeros(constants) if "constants" not in batched else jax.vmap(
+            PlantState.zeros
+        )(constants)
+        if "constants" in batched:
+            batched = (*batched, "initial_state")
+    named = dict(
+        constants=constants,
+        drive=drive,
+        controller_params=controller_params,
+        controller_state=controller_state,
+        initial_state=initial_state,
+    )
+    size = _batch_size(named, batched)
+    is_batched = {name: name in batched for name in _BATCHABLE}
+
+    def broadcast(tree):
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (size, *jnp.shape(x))), tree)
+
+    state0 = initial_state if is_batched["initial_state"] else broadcast(initial_state)
+    cstate0 = controller_state if is_batched["controller_state"] else broadcast(controller_state)
+    coefficients = (
+        jax.vmap(step_coefficients)(constants) if is_batched["constants"] else step_coefficients(constants)
+    )
+    substeps = constants.substeps
+    if is_batched["drive"]:
+        # (B, N, ...) → (N, ..., B) → (N_c, substeps, ..., B)
+        xs = _by_sample(_to_last(drive), substeps)
+        n_steps = jax.tree.leaves(drive)[0].shape[1]
+    else:
+        xs = _by_sample(drive, substeps)
+        n_steps = jax.tree.leaves(drive)[0].shape[0]
+    n_samples = n_steps // substeps
+    times = _sample_times(constants, n_samples, jnp.asarray(jax.tree.leaves(coefficients)[0]).dtype)
+
+    last = lambda flag: -1 if flag else None  # noqa: E731
+    shared_axes = (
+        last(is_batched["constants"]),
+        last(is_batched["constants"]),
+        last(is_batched["controller_params"]),
+        -1,
+        last(is_batched["drive"]),
+        None,
+    )
+
+    def member(c, coeffs, params, carry, d, t):
+        return _sample_step(controller, record, c, coeffs, params, carry, d, t)
+
+    vmapped = jax.vmap(member, in_axes=shared_axes, out_axes=(-1, -1))
+    c_in = _to_last(constants) if is_batched["constants"] else constants
+    coeffs_in = _to_last(coefficients) if is_batched["constants"] else coefficients
+    params_in = _to_last(controller_params) if is_batched["controller_params"] else controller_params
+
+    def body(carry, x):
+        d, t = x
+        return vmapped(c_in, coeffs_in, params_in, carry, d, t)
+
+    carry0 = (_to_last(state0), _to_last(cstate0))
+    (state, cstate), recorded = jax.lax.scan(body, carry0, (xs, times), unroll=unroll)
+    return RolloutResult(
+        state=_to_first(state), controller_state=_to_first(cstate), recorded=_to_first(recorded)
+    )
