@@ -83,7 +83,13 @@ def _forward_fn(constants, drive, gains):
 
     def forward(state0):
         result = rollout_batch(
-            constants, drive, modal_feedback, gains, None, state0, record_nothing,
+            constants,
+            drive,
+            modal_feedback,
+            gains,
+            None,
+            state0,
+            record_nothing,
             batched=("initial_state",),
         )
         return result.state
@@ -101,7 +107,9 @@ def measure_plant(batches, devices: int = 1) -> dict:
     forward = _forward_fn(constants, drive, gains)
     if devices > 1:
         mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
-        fn = jax.jit(jax.shard_map(forward, mesh=mesh, in_specs=(P("batch"),), out_specs=P("batch")))
+        fn = jax.jit(
+            jax.shard_map(forward, mesh=mesh, in_specs=(P("batch"),), out_specs=P("batch"))
+        )
     else:
         fn = jax.jit(forward)
     results = {}
@@ -113,7 +121,11 @@ def measure_plant(batches, devices: int = 1) -> dict:
         compiled = fn.lower(state0).compile()
         compile_s = time.perf_counter() - start
         seconds = _best_time(compiled, state0)
-        results[batch] = {"steps_per_s": batch * n_steps / seconds, "run_s": seconds, "compile_s": compile_s}
+        results[batch] = {
+            "steps_per_s": batch * n_steps / seconds,
+            "run_s": seconds,
+            "compile_s": compile_s,
+        }
         _log(f"  {devices} device(s), batch {batch}: {results[batch]['steps_per_s']:.3e} steps/s")
     return results
 
@@ -121,9 +133,18 @@ def measure_plant(batches, devices: int = 1) -> dict:
 def measure_sharded(devices: int, batches) -> dict:
     """Run `measure_plant` in a subprocess with `devices` forced host devices."""
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
-    cmd = [sys.executable, "-m", "flexjax.bench", "--worker-devices", str(devices),
-           "--batches", ",".join(map(str, batches))]
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"
+    ).strip()
+    cmd = [
+        sys.executable,
+        "-m",
+        "flexjax.bench",
+        "--worker-devices",
+        str(devices),
+        "--batches",
+        ",".join(map(str, batches)),
+    ]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"sharded worker failed ({out.returncode}): {out.stderr[-2000:]}")
@@ -181,8 +202,16 @@ def measure_grad(batch: int = 256) -> dict:
 
     def loss(gain_vector, state):
         g = gains.replace(g_q=gain_vector[0], g_v=gain_vector[1])
-        result = rollout_batch(constants, drive, modal_feedback, g, None, state, deflection_sq,
-                               batched=("initial_state",))
+        result = rollout_batch(
+            constants,
+            drive,
+            modal_feedback,
+            g,
+            None,
+            state,
+            deflection_sq,
+            batched=("initial_state",),
+        )
         return jnp.mean(jnp.sum(result.recorded, axis=-1))
 
     x = jnp.stack([gains.g_q, gains.g_v])
@@ -192,8 +221,12 @@ def measure_grad(batch: int = 256) -> dict:
     jax.block_until_ready(both(x, state0))
     t_forward = _best_time(forward, x, state0)
     t_both = _best_time(both, x, state0)
-    return {"grad_over_forward": t_both / t_forward, "grad_batch_size": batch,
-            "grad_forward_s": t_forward, "grad_value_and_grad_s": t_both}
+    return {
+        "grad_over_forward": t_both / t_forward,
+        "grad_batch_size": batch,
+        "grad_forward_s": t_forward,
+        "grad_value_and_grad_s": t_both,
+    }
 
 
 def run(quick: bool = False) -> dict:
@@ -225,7 +258,9 @@ def run(quick: bool = False) -> dict:
             )
         report["batch_scan_sharded"] = {str(b): r["steps_per_s"] for b, r in sharded.items()}
     _log("NumPy RK4 ...")
-    report["numpy_rk4_steps_per_s"] = measure_numpy(report["batch_size"], n_steps=50 if quick else 200)
+    report["numpy_rk4_steps_per_s"] = measure_numpy(
+        report["batch_size"], n_steps=50 if quick else 200
+    )
     report["numpy_batch_size"] = report["batch_size"]
     report["ratio_vs_numpy"] = report["plant_steps_per_s"] / report["numpy_rk4_steps_per_s"]
     try:
@@ -245,8 +280,12 @@ def run(quick: bool = False) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--json", action="store_true", help="print the JSON object only (the default output)")
-    parser.add_argument("--quick", action="store_true", help="smaller batches and baselines (for CI)")
+    parser.add_argument(
+        "--json", action="store_true", help="print the JSON object only (the default output)"
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="smaller batches and baselines (for CI)"
+    )
     parser.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
     parser.add_argument("--worker-devices", type=int, default=0, help=argparse.SUPPRESS)
     parser.add_argument("--batches", default=None, help=argparse.SUPPRESS)
@@ -258,7 +297,15 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(measure_plant(batches, devices=args.worker_devices)))
         return
     report = run(quick=args.quick)
-    print(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in report.items()}, indent=1))
+    print(
+        json.dumps(
+            {
+                k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in report.items()
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

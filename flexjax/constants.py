@@ -14,7 +14,7 @@ import numpy as np
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
-from flexjax.modes import mode_roots, modal_integrals, natural_frequencies, shape
+from flexjax.modes import modal_integrals, mode_roots, natural_frequencies, shape
 from flexjax.params import PlantParams
 
 __all__ = ["ModelConstants", "model_constants", "patch_matrix"]

@@ -104,9 +104,10 @@ def rigid_drive(scenario: Scenario, constants: ModelConstants) -> Drive:
     alpha = constants.guide_angle  # (3,)
     # Generalised force per unit modal mass, at each node: (N, K, 3, r).
     slider_term = nodes.rho_dd * jnp.sin(alpha - nodes.beta)  # (N, K, 3)
-    force = -(
-        slider_term[..., None] * constants.g0 + nodes.beta_dd[..., None] * constants.g1
-    ) / constants.modal_mass
+    force = (
+        -(slider_term[..., None] * constants.g0 + nodes.beta_dd[..., None] * constants.g1)
+        / constants.modal_mass
+    )
     # ∫₀ʰ Φ(h − s) [0, f(s)] ds by quadrature: weights h w_k φ(h − s_k), (K, 3, r).
     lag = dt * (1 - jnp.asarray(x01, dtype))
     response_q, response_v = impulse_response(constants.omega, constants.zeta, lag[:, None, None])

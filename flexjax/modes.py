@@ -78,9 +78,7 @@ def _gauss_legendre(n: int, length: float) -> tuple[np.ndarray, np.ndarray]:
     return (nodes + 1) * length / 2, weights * length / 2
 
 
-def modal_integrals(
-    theta: np.ndarray, link: LinkParams, points: int = 64
-) -> dict[str, np.ndarray]:
+def modal_integrals(theta: np.ndarray, link: LinkParams, points: int = 64) -> dict[str, np.ndarray]:
     """Gauss–Legendre modal integrals on [0, L], each shape (r,).
 
     modal_mass = ∫ρ_A Y_j², g0 = ∫ρ_A Y_j, g1 = ∫ρ_A x Y_j, curvature = ∫Y_j''².

@@ -147,13 +147,13 @@ class PatchParams:
         """Raise if a patch leaves [0, L] or two patches of one face overlap."""
         for face, length in (("sensor", self.sensor_length), ("actuator", self.actuator_length)):
             spans = sorted((c - length / 2, c + length / 2) for c in self.centers)
-            for (lo, hi), c in zip(spans, sorted(self.centers)):
+            for (lo, hi), c in zip(spans, sorted(self.centers), strict=True):
                 _require(
                     lo >= 0 and hi <= link_length,
                     f"{face} patch centred at {c!r} m spans [{lo:.6g}, {hi:.6g}] m, "
                     f"outside the link [0, {link_length!r}] m",
                 )
-            for (lo0, hi0), (lo1, hi1) in zip(spans, spans[1:]):
+            for (lo0, hi0), (lo1, hi1) in zip(spans, spans[1:], strict=False):
                 _require(
                     hi0 <= lo1,
                     f"{face} patches [{lo0:.6g}, {hi0:.6g}] m and [{lo1:.6g}, {hi1:.6g}] m "
@@ -225,7 +225,10 @@ class ModalParams:
             self.r_ctrl <= self.r_sim,
             f"r_ctrl={self.r_ctrl!r} controlled modes exceed r_sim={self.r_sim!r} simulated modes",
         )
-        _require(self.roots in ("exact", "paper"), f"roots must be 'exact' or 'paper', got {self.roots!r}")
+        _require(
+            self.roots in ("exact", "paper"),
+            f"roots must be 'exact' or 'paper', got {self.roots!r}",
+        )
         _require(
             self.frequencies in ("measured", "physical"),
             f"frequencies must be 'measured' or 'physical', got {self.frequencies!r}",

@@ -107,9 +107,7 @@ def plant_step(
 
 def sensor_voltages(constants: ModelConstants, q: Array) -> Array:
     """V_s = λ_s A_s q (eq. 15), (3, m); pass q̇ for the exact voltage rate."""
-    return constants.sensor_constant[:, None] * jnp.einsum(
-        "lmr,lr->lm", constants.sensor_matrix, q
-    )
+    return constants.sensor_constant[:, None] * jnp.einsum("lmr,lr->lm", constants.sensor_matrix, q)
 
 
 def actuator_force(constants: ModelConstants, v_act: Array) -> Array:

@@ -35,8 +35,12 @@ class ReferencePlant:
         as_np = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
         self.omega2 = as_np(constants.omega) ** 2  # (3, r)
         self.damping = 2 * as_np(constants.zeta) * as_np(constants.omega)
-        self.sensor = as_np(constants.sensor_constant)[:, None, None] * as_np(constants.sensor_matrix)
-        self.actuator = as_np(constants.actuator_constant)[:, None, None] * as_np(constants.actuator_matrix)
+        self.sensor = as_np(constants.sensor_constant)[:, None, None] * as_np(
+            constants.sensor_matrix
+        )
+        self.actuator = as_np(constants.actuator_constant)[:, None, None] * as_np(
+            constants.actuator_matrix
+        )
         self.modal_mass = as_np(constants.modal_mass)
         self.v_saturation = float(constants.v_saturation)
         self.filter = as_np(gains.filter)
@@ -51,10 +55,15 @@ class ReferencePlant:
         q_hat = np.einsum("lkm,lm...->lk...", self.filter, v_s)
         q_hat_dot = np.einsum("lkm,lm...->lk...", self.filter, v_s_rate)
         extra = (1,) * (q.ndim - 2)
-        force = -self.gain_q.reshape(*self.gain_q.shape, *extra) * q_hat - self.gain_v.reshape(
-            *self.gain_v.shape, *extra
-        ) * q_hat_dot
-        volts = np.clip(np.einsum("lmk,lk...->lm...", self.synthesizer, force), -self.v_saturation, self.v_saturation)
+        force = (
+            -self.gain_q.reshape(*self.gain_q.shape, *extra) * q_hat
+            - self.gain_v.reshape(*self.gain_v.shape, *extra) * q_hat_dot
+        )
+        volts = np.clip(
+            np.einsum("lmk,lk...->lm...", self.synthesizer, force),
+            -self.v_saturation,
+            self.v_saturation,
+        )
         modal_force = np.einsum("lmr,lm...->lr...", self.actuator, volts)
         return modal_force / self.modal_mass.reshape(*self.modal_mass.shape, *extra)
 
@@ -72,7 +81,11 @@ class ReferencePlant:
         n_steps = (force_half_grid.shape[0] - 1) // 2
         for n in range(n_steps):
             held = self.control_force(q, v)
-            f0, f1, f2 = force_half_grid[2 * n], force_half_grid[2 * n + 1], force_half_grid[2 * n + 2]
+            f0, f1, f2 = (
+                force_half_grid[2 * n],
+                force_half_grid[2 * n + 1],
+                force_half_grid[2 * n + 2],
+            )
             b0, b1, b2 = beta_half_grid[2 * n], beta_half_grid[2 * n + 1], beta_half_grid[2 * n + 2]
             k1q, k1v = v, self.acceleration(q, v, held, f0, b0)
             k2q = v + dt / 2 * k1v
@@ -86,7 +99,17 @@ class ReferencePlant:
         return q, v
 
     def scipy_dop853(
-        self, q, v, period, n_samples, times, force, beta_d_sq, state_scale, rtol=1e-8, atol_factor=1e-12
+        self,
+        q,
+        v,
+        period,
+        n_samples,
+        times,
+        force,
+        beta_d_sq,
+        state_scale,
+        rtol=1e-8,
+        atol_factor=1e-12,
     ):
         """One rollout (q, v: (3, r)) with DOP853 restarted at each control sample.
 
@@ -113,7 +136,13 @@ class ReferencePlant:
         for n in range(n_samples):
             held = self.control_force(y[:size].reshape(shape), y[size:].reshape(shape))
             sol = solve_ivp(
-                rhs, (n * period, (n + 1) * period), y, method="DOP853", rtol=rtol, atol=atol, args=(held,)
+                rhs,
+                (n * period, (n + 1) * period),
+                y,
+                method="DOP853",
+                rtol=rtol,
+                atol=atol,
+                args=(held,),
             )
             y = sol.y[:, -1]
         return y[:size].reshape(shape), y[size:].reshape(shape)

@@ -10,7 +10,8 @@ over devices along axis 0 with `jax.sharding.NamedSharding`.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +31,15 @@ from flexjax.plant import (
     step_coefficients,
 )
 
-__all__ = ["TraceStep", "record_trace", "record_nothing", "measure", "rollout", "rollout_batch", "RolloutResult"]
+__all__ = [
+    "TraceStep",
+    "record_trace",
+    "record_nothing",
+    "measure",
+    "rollout",
+    "rollout_batch",
+    "RolloutResult",
+]
 
 Record = Callable[[ModelConstants, PlantState, Measurement, Array, Any], Any]
 
@@ -94,7 +103,9 @@ def _sample_step(
     force_per_mass = actuator_force(constants, v_act) / constants.modal_mass
 
     def substep(s: PlantState, d: Drive) -> tuple[PlantState, None]:
-        return plant_step(coefficients, s, force_per_mass, d.dq, d.dv, d.beta_d_sq, constants.dt), None
+        return plant_step(
+            coefficients, s, force_per_mass, d.dq, d.dv, d.beta_d_sq, constants.dt
+        ), None
 
     if constants.substeps == 1:
         next_state, _ = substep(state, jax.tree.map(lambda x: x[0], drive))
@@ -134,7 +145,9 @@ def rollout(
 
     def body(carry, x):
         d, t = x
-        return _sample_step(controller, record, constants, coefficients, controller_params, carry, d, t)
+        return _sample_step(
+            controller, record, constants, coefficients, controller_params, carry, d, t
+        )
 
     (state, controller_state), recorded = jax.lax.scan(
         body, (state, controller_state), (xs, times), unroll=unroll
@@ -190,9 +203,11 @@ def rollout_batch(
     if initial_state is None:
         if "initial_state" in batched:
             raise ValueError("initial_state is named in batched but is None")
-        initial_state = PlantState.zeros(constants) if "constants" not in batched else jax.vmap(
-            PlantState.zeros
-        )(constants)
+        initial_state = (
+            PlantState.zeros(constants)
+            if "constants" not in batched
+            else jax.vmap(PlantState.zeros)(constants)
+        )
         if "constants" in batched:
             batched = (*batched, "initial_state")
     named = dict(
@@ -211,7 +226,9 @@ def rollout_batch(
     state0 = initial_state if is_batched["initial_state"] else broadcast(initial_state)
     cstate0 = controller_state if is_batched["controller_state"] else broadcast(controller_state)
     coefficients = (
-        jax.vmap(step_coefficients)(constants) if is_batched["constants"] else step_coefficients(constants)
+        jax.vmap(step_coefficients)(constants)
+        if is_batched["constants"]
+        else step_coefficients(constants)
     )
     substeps = constants.substeps
     if is_batched["drive"]:
@@ -240,7 +257,9 @@ def rollout_batch(
     vmapped = jax.vmap(member, in_axes=shared_axes, out_axes=(-1, -1))
     c_in = _to_last(constants) if is_batched["constants"] else constants
     coeffs_in = _to_last(coefficients) if is_batched["constants"] else coefficients
-    params_in = _to_last(controller_params) if is_batched["controller_params"] else controller_params
+    params_in = (
+        _to_last(controller_params) if is_batched["controller_params"] else controller_params
+    )
 
     def body(carry, x):
         d, t = x

@@ -11,7 +11,8 @@ and `state` are any pytrees. A controller sees one rollout; the batched rollout 
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from jax import Array
 

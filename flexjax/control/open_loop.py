@@ -17,4 +17,6 @@ def no_control(params: None, state: None, measurement: Measurement) -> tuple[Arr
 
 def constant_voltage(params: Array, state: None, measurement: Measurement) -> tuple[Array, None]:
     """The voltages `params` (3, m), whatever is measured."""
-    return jnp.broadcast_to(params, measurement.v_sensor.shape).astype(measurement.v_sensor.dtype), state
+    return jnp.broadcast_to(params, measurement.v_sensor.shape).astype(
+        measurement.v_sensor.dtype
+    ), state

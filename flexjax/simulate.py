@@ -1,0 +1,168 @@
+"""Command line: one scenario → trace file + summary.
+
+    python -m flexjax.simulate --scenario paper-circle --controller none --out trace.npz
+
+Every flag has a default (the paper circle, no control, float64). Lengths on the command
+line and in the summary are labelled; the trace itself is SI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SCENARIOS = ("paper-circle", "point-to-point", "random-smooth")
+CONTROLLERS = ("none", "constant")
+DEFAULT_OUT = "results/simulate/trace.npz"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m flexjax.simulate", description=__doc__.splitlines()[0]
+    )
+    p.add_argument("--scenario", choices=SCENARIOS, default="paper-circle")
+    p.add_argument("--controller", choices=CONTROLLERS, default="none")
+    p.add_argument(
+        "--voltage", type=float, default=10.0, help="V on every actuator (--controller constant)"
+    )
+    p.add_argument("--preset", default="default", help="parameter preset (flexjax.params.PRESETS)")
+    p.add_argument("--out", default=DEFAULT_OUT, help=f"trace file (.npz); default {DEFAULT_OUT}")
+    p.add_argument(
+        "--duration", type=float, default=None, help="run length in s (default: the scenario's)"
+    )
+    p.add_argument("--rsim", type=int, default=None, help="simulated modes per link (default 5)")
+    p.add_argument("--dt", type=float, default=None, help="plant step in s (default 1e-4)")
+    p.add_argument(
+        "--control-period", type=float, default=None, help="controller period in s (default = dt)"
+    )
+    p.add_argument("--t-ramp", type=float, default=1e-3, help="paper circle start/stop ramp in s")
+    p.add_argument("--n-rev", type=int, default=5, help="paper circle revolutions")
+    p.add_argument("--rest", type=float, default=0.3, help="rest after the motion in s")
+    p.add_argument("--seed", type=int, default=0, help="random-smooth trajectory seed")
+    p.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    return p
+
+
+def _params(args):
+    from flexjax.params import preset
+
+    params = preset(args.preset)
+    modal = params.modal
+    if args.rsim is not None:
+        modal = dataclasses.replace(modal, r_sim=args.rsim, r_ctrl=min(modal.r_ctrl, args.rsim))
+    dt = params.dt if args.dt is None else args.dt
+    period = dt if args.control_period is None else args.control_period
+    return params.replace(modal=modal, dt=dt, control_period=period)
+
+
+def _trajectory(args):
+    from flexjax.geometry import HOME_POSE
+    from flexjax.trajectories import PaperCircle, PointToPoint, RandomSmooth
+
+    if args.scenario == "paper-circle":
+        return PaperCircle(n_rev=args.n_rev, t_ramp=args.t_ramp, rest=args.rest)
+    if args.scenario == "point-to-point":
+        start = jnp.asarray(HOME_POSE)
+        return PointToPoint(
+            start=start, end=start + jnp.asarray([0.02, 0.01, 0.0]), move_time=0.1, rest=args.rest
+        )
+    return RandomSmooth.sample(jax.random.key(args.seed), rest=args.rest)
+
+
+def _controller(args, constants):
+    from flexjax.control import constant_voltage, no_control
+
+    if args.controller == "none":
+        return no_control, None, {"name": "none"}
+    volts = jnp.full((3, constants.n_patches), args.voltage, dtype=constants.omega.dtype)
+    return constant_voltage, volts, {"name": "constant", "voltage_V": args.voltage}
+
+
+def summary(trace: dict) -> str:
+    w = np.abs(trace["w_patch"]) * 1e3  # (N, 3, m) mm
+    vs = np.abs(trace["v_sensor"])
+    lines = [f"t = 0 … {trace['t'][-1]:.4g} s, {len(trace['t'])} samples"]
+    lines.append("max |w| at patch centres (mm):")
+    header = "        " + "".join(f"  patch {k + 1:<6d}" for k in range(w.shape[2]))
+    lines.append(header)
+    for i in range(3):
+        lines.append(
+            f"  link {i + 1}" + "".join(f"  {w[:, i, k].max():<12.5f}" for k in range(w.shape[2]))
+        )
+    lines.append("max |V_s| per link (V): " + ", ".join(f"{vs[:, i].max():.4g}" for i in range(3)))
+    lines.append(f"max |V_a| (V): {np.abs(trace['v_act']).max():.4g}")
+    meta = trace["meta"] if isinstance(trace["meta"], dict) else {}
+    if meta.get("diverged"):
+        lines.append(f"DIVERGED at t = {meta['diverged_at_s']:.6g} s")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    # A script may set JAX's configuration; the library never does.
+    jax.config.update("jax_enable_x64", not args.float32)
+    import flexjax
+    from flexjax.constants import model_constants
+    from flexjax.drive import make_scenario, rigid_drive
+    from flexjax.kinematics import UnreachableError
+    from flexjax.rollout import rollout
+    from flexjax.trace import build_trace, load_trace, save_trace
+
+    try:
+        params = _params(args)
+    except ValueError as error:
+        print(f"error: bad parameters: {error}", file=sys.stderr)
+        return 2
+    trajectory = _trajectory(args)
+    constants = model_constants(params)
+    try:
+        scenario = make_scenario(
+            trajectory, params.geometry, params.dt, params.substeps, args.duration
+        )
+    except (UnreachableError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    controller, controller_params, controller_meta = _controller(args, constants)
+    start = time.perf_counter()
+    run = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))
+    result = run(constants, rigid_drive(scenario, constants), controller, controller_params)
+    jax.block_until_ready(result)
+    elapsed = time.perf_counter() - start
+    meta = {
+        "library": "flexjax",
+        "version": flexjax.__version__,
+        "jax_version": jax.__version__,
+        "dtype": str(constants.omega.dtype),
+        "scenario": {
+            "name": args.scenario,
+            "trajectory": _describe(trajectory),
+            "duration_s": float(scenario.t_samples[-1]),
+        },
+        "controller": controller_meta,
+        "params": dataclasses.asdict(params),
+    }
+    trace = build_trace(scenario, constants, result, meta)
+    path = save_trace(args.out, trace)
+    print(summary(load_trace(path)))
+    print(f"trace written to {path} ({elapsed:.2f} s incl. compilation)")
+    return 0
+
+
+def _describe(trajectory) -> dict:
+    out = {"family": type(trajectory).__name__}
+    for field in dataclasses.fields(trajectory):
+        value = getattr(trajectory, field.name)
+        out[field.name] = (
+            np.asarray(value).tolist() if not isinstance(value, (int, float)) else value
+        )
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
