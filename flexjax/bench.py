@@ -235,6 +235,10 @@ def run(quick: bool = False) -> dict:
     report["horizon_s"] = HORIZON_S
     report["jax_version"] = jax.__version__
     report["cpu_count"] = os.cpu_count()
+    start = time.perf_counter()
+    workload()
+    # Sampling the trajectory and integrating its forcing, compilation included (once).
+    report["scenario_s"] = time.perf_counter() - start
     batches = (256, 1024) if quick else DEFAULT_BATCHES
     _log("JAX plant, one device:")
     single = measure_plant(batches, devices=1)
@@ -274,7 +278,13 @@ def run(quick: bool = False) -> dict:
             f"scipy not installed ({error}); pip install 'flexjax[dev]'"
         )
     _log("value-and-grad ...")
-    report.update(measure_grad(64 if quick else 256))
+    # The headline is one trajectory, as issue 2 defines it; batch 256 is the tuning case.
+    single_grad = measure_grad(1)
+    report["grad_over_forward"] = single_grad["grad_over_forward"]
+    report["grad_forward_s"] = single_grad["grad_forward_s"]
+    report["grad_batch_size"] = 1
+    batch_grad = measure_grad(64 if quick else 256)
+    report[f"grad_over_forward_batch{batch_grad['grad_batch_size']}"] = batch_grad["grad_over_forward"]
     return report
 
 
