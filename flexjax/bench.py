@@ -284,7 +284,9 @@ def run(quick: bool = False) -> dict:
     report["grad_forward_s"] = single_grad["grad_forward_s"]
     report["grad_batch_size"] = 1
     batch_grad = measure_grad(64 if quick else 256)
-    report[f"grad_over_forward_batch{batch_grad['grad_batch_size']}"] = batch_grad["grad_over_forward"]
+    report[f"grad_over_forward_batch{batch_grad['grad_batch_size']}"] = batch_grad[
+        "grad_over_forward"
+    ]
     return report
 
 

@@ -2,7 +2,7 @@
 
 `ModelConstants` is a pytree of arrays, so a batch of perturbed plants (domain
 randomisation, robustness studies) is a `ModelConstants` with a leading batch axis,
-built with `jax.tree.map(jnp.stack, ...)` or `perturb`. Per-link arrays have a leading
+built for instance with `jax.tree.map(lambda *x: jnp.stack(x), *constants_list)`. Per-link arrays have a leading
 axis of 3 even though the three links are alike by default, so that each link can be
 perturbed on its own.
 """

@@ -81,16 +81,21 @@ class PaperCircle:
         return self.motion_time + self.rest
 
     def time_scaling(self, t: Array) -> Array:
-        """τ(t) (s of the literal eq. (21) clock)."""
+        """τ(t) (s of the literal eq. (21) clock); 0 before t = 0 (the platform waits at
+        its start pose)."""
         tr, t_stop = self.t_ramp, self.motion_time
         tau_total = self.n_rev / self.frequency_hz
         ramp_up = tr * smoothstep_integral(t / tr)
         cruise = tr / 2 + (t - tr)
         ramp_down = tau_total - tr * smoothstep_integral((t_stop - t) / tr)
         return jnp.where(
-            t < tr,
-            ramp_up,
-            jnp.where(t < t_stop - tr, cruise, jnp.where(t < t_stop, ramp_down, tau_total)),
+            t < 0,
+            0.0,
+            jnp.where(
+                t < tr,
+                ramp_up,
+                jnp.where(t < t_stop - tr, cruise, jnp.where(t < t_stop, ramp_down, tau_total)),
+            ),
         )
 
     def pose(self, t: Array) -> Array:
