@@ -23,6 +23,7 @@ __all__ = [
     "PlantState",
     "StepCoefficients",
     "impulse_response",
+    "oscillator_transition",
     "step_coefficients",
     "plant_step",
     "sensor_voltages",
@@ -74,15 +75,21 @@ class StepCoefficients:
     hold_v: Array
 
 
-def step_coefficients(constants: ModelConstants) -> StepCoefficients:
-    omega, zeta, h = constants.omega, constants.zeta, constants.dt
+def oscillator_transition(omega: Array, zeta: Array, h: float) -> tuple[Array, Array, Array, Array]:
+    """a11, a12, a21, a22 of the exact step over h of ẍ + 2ζωẋ + ω²x = 0."""
     sigma, omega_d, ec, es = _damped(omega, zeta, h)
-    a11 = ec + sigma / omega_d * es
-    a12 = es / omega_d
-    a21 = -(omega**2) / omega_d * es
-    a22 = ec - sigma / omega_d * es
+    return (
+        ec + sigma / omega_d * es,
+        es / omega_d,
+        -(omega**2) / omega_d * es,
+        ec - sigma / omega_d * es,
+    )
+
+
+def step_coefficients(constants: ModelConstants) -> StepCoefficients:
+    a11, a12, a21, a22 = oscillator_transition(constants.omega, constants.zeta, constants.dt)
     return StepCoefficients(
-        a11=a11, a12=a12, a21=a21, a22=a22, hold_q=(1 - a11) / omega**2, hold_v=a12
+        a11=a11, a12=a12, a21=a21, a22=a22, hold_q=(1 - a11) / constants.omega**2, hold_v=a12
     )
 
 

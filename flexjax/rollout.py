@@ -32,6 +32,7 @@ from flexjax.plant import (
 )
 
 __all__ = [
+    "SensorNoise",
     "TraceStep",
     "record_trace",
     "record_nothing",
@@ -92,12 +93,21 @@ def _sample_step(
     constants: ModelConstants,
     coefficients: StepCoefficients,
     controller_params: Any,
+    noise: SensorNoise | None,
     carry: tuple[PlantState, Any],
     drive: Drive,  # (substeps, ...) of this control period
     t: Array,
+    index: Array,
 ):
     state, controller_state = carry
     measurement = measure(constants, state, t)
+    if noise is not None:
+        white = jax.random.normal(
+            jax.random.fold_in(noise.key, index),
+            measurement.v_sensor.shape,
+            measurement.v_sensor.dtype,
+        )
+        measurement = measurement.replace(v_sensor=measurement.v_sensor + noise.sigma * white)
     v_cmd, controller_state = controller(controller_params, controller_state, measurement)
     v_act = jnp.clip(v_cmd, -constants.v_saturation, constants.v_saturation)
     force_per_mass = actuator_force(constants, v_act) / constants.modal_mass
@@ -120,8 +130,18 @@ def _by_sample(drive: Drive, substeps: int) -> Drive:
     return jax.tree.map(lambda x: x.reshape(x.shape[0] // substeps, substeps, *x.shape[1:]), drive)
 
 
-def _sample_times(constants: ModelConstants, n_samples: int, dtype) -> Array:
-    return jnp.arange(n_samples, dtype=dtype) * (constants.dt * constants.substeps)
+def _sample_times(constants: ModelConstants, n_samples: int, dtype) -> tuple[Array, Array]:
+    index = jnp.arange(n_samples)
+    return index.astype(dtype) * (constants.dt * constants.substeps), index
+
+
+@pytree_dataclass
+class SensorNoise:
+    """White sensor noise of standard deviation `sigma` (V) on every sensor, drawn from
+    `key` folded with the sample index (the same key gives the same noise)."""
+
+    sigma: Array  # ()
+    key: Array  # a PRNG key
 
 
 def rollout(
@@ -133,6 +153,7 @@ def rollout(
     initial_state: PlantState | None = None,
     record: Record = record_trace,
     unroll: int = 1,
+    noise: SensorNoise | None = None,
 ) -> RolloutResult:
     """One closed-loop rollout over the whole `drive` (N plant steps, N_c = N / substeps
     control samples). `controller` and `record` must be hashable functions when jitted
@@ -141,21 +162,28 @@ def rollout(
     coefficients = step_coefficients(constants)
     xs = _by_sample(drive, constants.substeps)
     n_samples = drive.dq.shape[0] // constants.substeps
-    times = _sample_times(constants, n_samples, constants.omega.dtype)
+    times, index = _sample_times(constants, n_samples, constants.omega.dtype)
 
     def body(carry, x):
-        d, t = x
+        d, t, n = x
         return _sample_step(
-            controller, record, constants, coefficients, controller_params, carry, d, t
+            controller, record, constants, coefficients, controller_params, noise, carry, d, t, n
         )
 
     (state, controller_state), recorded = jax.lax.scan(
-        body, (state, controller_state), (xs, times), unroll=unroll
+        body, (state, controller_state), (xs, times, index), unroll=unroll
     )
     return RolloutResult(state=state, controller_state=controller_state, recorded=recorded)
 
 
-_BATCHABLE = ("constants", "drive", "controller_params", "controller_state", "initial_state")
+_BATCHABLE = (
+    "constants",
+    "drive",
+    "controller_params",
+    "controller_state",
+    "initial_state",
+    "noise",
+)
 
 
 def _batch_size(named: dict[str, Any], batched: Iterable[str]) -> int:
@@ -191,6 +219,7 @@ def rollout_batch(
     record: Record = record_trace,
     batched: Iterable[str] = ("initial_state",),
     unroll: int = 1,
+    noise: SensorNoise | None = None,
 ) -> RolloutResult:
     """B rollouts in one scan. Inputs named in `batched` (a subset of "constants",
     "drive", "controller_params", "controller_state", "initial_state") have a leading
@@ -216,6 +245,7 @@ def rollout_batch(
         controller_params=controller_params,
         controller_state=controller_state,
         initial_state=initial_state,
+        noise=noise,
     )
     size = _batch_size(named, batched)
     is_batched = {name: name in batched for name in _BATCHABLE}
@@ -239,20 +269,24 @@ def rollout_batch(
         xs = _by_sample(drive, substeps)
         n_steps = jax.tree.leaves(drive)[0].shape[0]
     n_samples = n_steps // substeps
-    times = _sample_times(constants, n_samples, jnp.asarray(jax.tree.leaves(coefficients)[0]).dtype)
+    times, index = _sample_times(
+        constants, n_samples, jnp.asarray(jax.tree.leaves(coefficients)[0]).dtype
+    )
 
     last = lambda flag: -1 if flag else None  # noqa: E731
     shared_axes = (
         last(is_batched["constants"]),
         last(is_batched["constants"]),
         last(is_batched["controller_params"]),
+        last(is_batched["noise"]),
         -1,
         last(is_batched["drive"]),
         None,
+        None,
     )
 
-    def member(c, coeffs, params, carry, d, t):
-        return _sample_step(controller, record, c, coeffs, params, carry, d, t)
+    def member(c, coeffs, params, noise_, carry, d, t, n):
+        return _sample_step(controller, record, c, coeffs, params, noise_, carry, d, t, n)
 
     vmapped = jax.vmap(member, in_axes=shared_axes, out_axes=(-1, -1))
     c_in = _to_last(constants) if is_batched["constants"] else constants
@@ -261,12 +295,14 @@ def rollout_batch(
         _to_last(controller_params) if is_batched["controller_params"] else controller_params
     )
 
+    noise_in = _to_last(noise) if is_batched["noise"] else noise
+
     def body(carry, x):
-        d, t = x
-        return vmapped(c_in, coeffs_in, params_in, carry, d, t)
+        d, t, n = x
+        return vmapped(c_in, coeffs_in, params_in, noise_in, carry, d, t, n)
 
     carry0 = (_to_last(state0), _to_last(cstate0))
-    (state, cstate), recorded = jax.lax.scan(body, carry0, (xs, times), unroll=unroll)
+    (state, cstate), recorded = jax.lax.scan(body, carry0, (xs, times, index), unroll=unroll)
     return RolloutResult(
         state=_to_first(state), controller_state=_to_first(cstate), recorded=_to_first(recorded)
     )

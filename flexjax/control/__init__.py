@@ -1,21 +1,64 @@
-"""Controllers: pure functions `(params, state, measurement) -> (voltages, state)`."""
+"""Controllers: pure functions `(params, state, measurement) -> (voltages, state)`.
+
+Each controller has a parameter pytree with a `build` (or builder function) and, where it
+keeps state, an `init_state()`. `make_controller` assembles the named controllers with
+MODEL.md §6's defaults.
+"""
 
 from flexjax.control.base import Controller, Measurement
+from flexjax.control.delay import DelayState, delayed, delayed_init
+from flexjax.control.dvf import VelocityFeedback, velocity_feedback
+from flexjax.control.emc import (
+    OnlineEMC,
+    emc_gains,
+    emc_ratios,
+    imsc_gains,
+    modal_energies,
+    online_emc,
+)
+from flexjax.control.estimation import RateEstimator, estimate_rate, lowpass_coefficient
+from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import (
     ModalGains,
+    modal_estimate,
     modal_feedback,
     modal_filter_matrix,
+    modal_law,
     synthesizer_matrix,
 )
 from flexjax.control.open_loop import constant_voltage, no_control
+from flexjax.control.ppf import PPF, ppf
+from flexjax.control.presets import CONTROLLERS, ControllerSetup, make_controller
 
 __all__ = [
+    "CONTROLLERS",
     "Controller",
+    "ControllerSetup",
+    "DelayState",
     "Measurement",
     "ModalGains",
+    "OnlineEMC",
+    "PPF",
+    "RateEstimator",
+    "VelocityFeedback",
+    "constant_voltage",
+    "delayed",
+    "delayed_init",
+    "emc_gains",
+    "emc_ratios",
+    "estimate_rate",
+    "imsc_gains",
+    "lowpass_coefficient",
+    "lqr_gains",
+    "make_controller",
+    "modal_energies",
+    "modal_estimate",
     "modal_feedback",
     "modal_filter_matrix",
-    "synthesizer_matrix",
-    "constant_voltage",
+    "modal_law",
     "no_control",
+    "online_emc",
+    "ppf",
+    "synthesizer_matrix",
+    "velocity_feedback",
 ]

@@ -171,7 +171,8 @@ def test_modal_velocity_feedback_sets_mode_1_decay_rate(g_v):
     decays faster than without control (MODEL.md §5 sign consistency), with g_v < 0 slower."""
     constants = model_constants(PlantParams())
     g_q = jnp.zeros((3, 3))
-    gains = ModalGains.build(constants, g_q, jnp.full((3, 3), g_v))
+    # build() rejects negative gains; the sign test sets g_v on a built gain set directly.
+    gains = ModalGains.build(constants, g_q, jnp.zeros((3, 3))).replace(g_v=jnp.full((3, 3), g_v))
     q0 = np.zeros((3, 5))
     q0[:, 0] = 1e-6
     state = initial_state(q0)

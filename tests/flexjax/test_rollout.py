@@ -96,9 +96,7 @@ def test_batched_initial_state_equals_loop(setup):
 def test_batched_controller_params_equals_loop(setup):
     """rollout_batch over B sets of modal gains (different g_v, g_q) equals a loop."""
     constants, drive, _ = setup
-    gains = [
-        _gains(constants, g_v, g_q) for g_v, g_q in ((0.0, 0.0), (15.0, 200.0), (40.0, -300.0))
-    ]
+    gains = [_gains(constants, g_v, g_q) for g_v, g_q in ((0.0, 0.0), (15.0, 200.0), (40.0, 300.0))]
     state = _initial_states(1, 1)[0]
     singles = [
         rollout_jit(constants, drive, modal_feedback, controller_params=g, initial_state=state)
