@@ -28,9 +28,6 @@ import numpy as np
 HORIZON_S = 1.0
 DEFAULT_BATCHES = (256, 512, 1024, 2048)
 SHARDED_BATCHES = (1024, 2048, 4096)
-# λ of the paper-simulation preset (MODEL.md §6) and the paper's EMC ratios (22) for link 1.
-WEIGHTING = 3.39e-3
-EMC_RATIOS = (1.0, 0.315, 0.041)
 
 
 def _log(*args) -> None:
@@ -49,7 +46,8 @@ def _best_time(fn, *args, repeats: int = 3) -> float:
 def workload(horizon_s: float = HORIZON_S):
     """Constants, drive (1 s of the paper circle), modal gains and a record function."""
     from flexjax.constants import model_constants
-    from flexjax.control.modal import ModalGains
+    from flexjax.control.emc import emc_gains
+    from flexjax.control.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
     from flexjax.drive import make_scenario, rigid_drive
     from flexjax.params import PlantParams
     from flexjax.trajectories import PaperCircle
@@ -60,12 +58,8 @@ def workload(horizon_s: float = HORIZON_S):
     drive = rigid_drive(scenario, constants)
     n_steps = int(round(horizon_s / params.dt))
     drive = jax.tree.map(lambda x: x[:n_steps], drive)
-    omega = constants.omega[:, :3]
-    # Exact LQR gains of ẍ + ω²x = u for mode 1, scaled by the EMC ratios (MODEL.md §6).
-    g_q1 = omega[:, :1] * (jnp.sqrt(omega[:, :1] ** 2 + 1 / WEIGHTING) - omega[:, :1])
-    g_v1 = jnp.sqrt(2 * g_q1 + 1 / WEIGHTING)
-    ratios = jnp.asarray(EMC_RATIOS)
-    gains = ModalGains.build(constants, g_q1 * ratios, g_v1 * ratios)
+    # EMC itself (MODEL.md §6): LQR mode-1 gains for λ, scaled by the paper's ratios (22).
+    gains = emc_gains(constants, jnp.asarray(PAPER_RATIOS), weighting=SIMULATION_WEIGHTING)
     return params, constants, drive, gains
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 
@@ -18,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 SCENARIOS = ("paper-circle", "point-to-point", "random-smooth")
-CONTROLLERS = ("none", "constant")
+CONTROLLERS = ("none", "imsc", "emc", "emc-online", "mimsc", "dvf", "ppf", "constant")
 DEFAULT_OUT = "results/simulate/trace.npz"
 
 
@@ -31,7 +32,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--voltage", type=float, default=10.0, help="V on every actuator (--controller constant)"
     )
-    p.add_argument("--preset", default="default", help="parameter preset (flexjax.params.PRESETS)")
+    p.add_argument(
+        "--preset",
+        default="paper-simulation",
+        help="parameter preset (flexjax.params.PRESETS); paper-simulation and paper-experiment "
+        "also select the controller preset of MODEL.md §6",
+    )
+    p.add_argument(
+        "--velocity",
+        choices=("ideal", "estimated"),
+        default="ideal",
+        help="modal velocity: exact sensor rate (privileged) or filtered difference",
+    )
+    p.add_argument("--weighting", type=float, default=3.39e-3, help="LQR weighting λ (IMSC, EMC)")
+    p.add_argument(
+        "--noise", type=float, default=0.0, help="sensor noise σ in V (seeded by --seed)"
+    )
+    p.add_argument("--delay", type=int, default=0, help="controller delay in whole samples")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"trace file (.npz); default {DEFAULT_OUT}")
     p.add_argument(
         "--duration", type=float, default=None, help="run length in s (default: the scenario's)"
@@ -75,13 +92,40 @@ def _trajectory(args):
     return RandomSmooth.sample(jax.random.key(args.seed), rest=args.rest)
 
 
-def _controller(args, constants):
-    from flexjax.control import constant_voltage, no_control
+def _controller(args, constants, drive):
+    """(controller, params, state, description, modal filter or None)."""
+    from flexjax.control import ModalGains, constant_voltage, delayed, delayed_init, make_controller
+    from flexjax.control.emc import OnlineEMC
 
-    if args.controller == "none":
-        return no_control, None, {"name": "none"}
-    volts = jnp.full((3, constants.n_patches), args.voltage, dtype=constants.omega.dtype)
-    return constant_voltage, volts, {"name": "constant", "voltage_V": args.voltage}
+    if args.controller == "constant":
+        volts = jnp.full((3, constants.n_patches), args.voltage, dtype=constants.omega.dtype)
+        setup = (constant_voltage, volts, None, {"name": "constant", "voltage_V": args.voltage})
+    else:
+        preset = args.preset if args.preset == "paper-experiment" else "paper-simulation"
+        made = make_controller(
+            args.controller,
+            constants,
+            drive,
+            r_ctrl=_r_ctrl(args),
+            weighting=args.weighting,
+            velocity=args.velocity,
+            preset=preset,
+        )
+        setup = (made.controller, made.params, made.state, made.description)
+    controller, params, state, description = setup
+    modal = params.base if isinstance(params, OnlineEMC) else params
+    modal_filter = modal.filter if isinstance(modal, ModalGains) else None
+    if args.delay:
+        state = delayed_init(state, args.delay, constants.n_patches, constants.omega.dtype)
+        controller = delayed(controller)
+        description = dict(description, delay_samples=args.delay)
+    return controller, params, state, description, modal_filter
+
+
+def _r_ctrl(args) -> int:
+    from flexjax.params import preset
+
+    return preset(args.preset).modal.r_ctrl
 
 
 def summary(trace: dict) -> str:
@@ -111,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     from flexjax.constants import model_constants
     from flexjax.drive import make_scenario, rigid_drive
     from flexjax.kinematics import UnreachableError
-    from flexjax.rollout import rollout
+    from flexjax.plant import sensor_voltages
+    from flexjax.rollout import SensorNoise, rollout
     from flexjax.trace import build_trace, load_trace, save_trace
 
     try:
@@ -128,10 +173,25 @@ def main(argv: list[str] | None = None) -> int:
     except (UnreachableError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    controller, controller_params, controller_meta = _controller(args, constants)
+    drive = rigid_drive(scenario, constants)
+    try:
+        controller, controller_params, controller_state, controller_meta, modal_filter = (
+            _controller(args, constants, drive)
+        )
+    except ValueError as error:
+        print(f"error: bad controller settings: {error}", file=sys.stderr)
+        return 2
+    noise = None
+    if args.noise:
+        if not (math.isfinite(args.noise) and args.noise > 0):
+            print(f"error: --noise must be a positive σ in V, got {args.noise!r}", file=sys.stderr)
+            return 2
+        noise = SensorNoise(
+            sigma=jnp.asarray(args.noise, constants.omega.dtype), key=jax.random.key(args.seed)
+        )
     start = time.perf_counter()
     run = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))
-    result = run(constants, rigid_drive(scenario, constants), controller, controller_params)
+    result = run(constants, drive, controller, controller_params, controller_state, noise=noise)
     jax.block_until_ready(result)
     elapsed = time.perf_counter() - start
     meta = {
@@ -144,10 +204,21 @@ def main(argv: list[str] | None = None) -> int:
             "trajectory": _describe(trajectory),
             "duration_s": float(scenario.t_samples[-1]),
         },
-        "controller": controller_meta,
+        "controller": dict(controller_meta, noise_sigma_V=args.noise),
         "params": dataclasses.asdict(params),
     }
-    trace = build_trace(scenario, constants, result, meta)
+    q_hat = None
+    if modal_filter is not None:
+        # The controller's estimate, from the trace's sensor voltages (measured, with noise,
+        # at the samples; the final row is the noise-free end state).
+        v_sensor = np.concatenate(
+            [
+                np.asarray(result.recorded.v_sensor),
+                np.asarray(sensor_voltages(constants, result.state.q))[None],
+            ]
+        )
+        q_hat = np.einsum("lkm,nlm->nlk", np.asarray(modal_filter), v_sensor)
+    trace = build_trace(scenario, constants, result, meta, q_hat=q_hat)
     path = save_trace(args.out, trace)
     print(summary(load_trace(path)))
     print(f"trace written to {path} ({elapsed:.2f} s incl. compilation)")
