@@ -122,25 +122,25 @@ def paper_experiment_emc(
     )
 
 
-def _target_damping(constants: ModelConstants, reference: ModalGains) -> float:
-    return mode_damping(modal_state_matrix(constants, reference, 0), float(constants.omega[0, 0]))
+def _matched_gain(constants: ModelConstants, reference: ModalGains, state_matrix) -> float:
+    """The gain g at which mode 1 of link 1 under `state_matrix(g)` has the closed-loop
+    damping ratio of `reference` (EMC)."""
+    w1 = float(constants.omega[0, 0])
+    target = mode_damping(modal_state_matrix(constants, reference, 0), w1)
+    return match_damping(lambda g: mode_damping(state_matrix(g), w1), target)
 
 
 def default_dvf_gain(constants: ModelConstants, reference: ModalGains) -> float:
     """DVF gain giving mode 1 of link 1 the closed-loop damping of `reference` (EMC)."""
-    target = _target_damping(constants, reference)
-    w1 = float(constants.omega[0, 0])
-    return match_damping(
-        lambda g: mode_damping(velocity_feedback_state_matrix(constants, g, 0), w1), target
+    return _matched_gain(
+        constants, reference, lambda g: velocity_feedback_state_matrix(constants, g, 0)
     )
 
 
 def default_ppf_gain(constants: ModelConstants, reference: ModalGains, r_ctrl: int) -> float:
     """PPF gain giving mode 1 of link 1 the closed-loop damping of `reference` (EMC)."""
-    target = _target_damping(constants, reference)
-    w1 = float(constants.omega[0, 0])
-    return match_damping(
-        lambda g: mode_damping(ppf_state_matrix(constants, g, r_ctrl, 0, PPF_DAMPING), w1), target
+    return _matched_gain(
+        constants, reference, lambda g: ppf_state_matrix(constants, g, r_ctrl, 0, PPF_DAMPING)
     )
 
 
