@@ -165,10 +165,15 @@ def make_controller(
     if preset == "paper-experiment":
         r_ctrl = 2
         emc = paper_experiment_emc(constants, velocity, cutoff_hz)
-        ratios = np.asarray([[1.0, EXPERIMENT_GAINS["mode2_ratio"]]] * 3)
+        # Links 2 and 3 are not controlled in the experiment: no ratios for them.
+        ratios = np.asarray([[1.0, EXPERIMENT_GAINS["mode2_ratio"]], [0.0, 0.0], [0.0, 0.0]])
     else:
         emc, ratios = paper_simulation_emc(constants, drive, r_ctrl, weighting, velocity, cutoff_hz)
-    description.update(r_ctrl=r_ctrl, weighting=weighting, cutoff_hz=cutoff_hz)
+    # The experiment's EMC gains are given, not derived from λ; IMSC and MIMSC still use λ.
+    uses_weighting = preset == "paper-simulation" or name in ("imsc", "mimsc")
+    description.update(
+        r_ctrl=r_ctrl, weighting=weighting if uses_weighting else None, cutoff_hz=cutoff_hz
+    )
     if name == "emc":
         description["emc_ratios"] = np.asarray(ratios).tolist()
         params = emc
