@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import operator
 from typing import Any
 
 import jax.numpy as jnp
@@ -22,7 +23,11 @@ class DelayState:
 
 def delayed_init(inner_state: Any, n_delay: int, n_patches: int, dtype=None) -> DelayState:
     """Initial state of `delayed(controller, n_delay)`: zero volts during the first samples."""
-    if not (isinstance(n_delay, int) and n_delay >= 1):
+    try:
+        n_delay = operator.index(n_delay)
+    except TypeError:
+        raise ValueError(f"n_delay must be an integer ≥ 1 sample, got {n_delay!r}") from None
+    if n_delay < 1:
         raise ValueError(f"n_delay must be an integer ≥ 1 sample, got {n_delay!r}")
     return DelayState(inner=inner_state, queue=jnp.zeros((n_delay, 3, n_patches), dtype=dtype))
 

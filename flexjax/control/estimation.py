@@ -16,6 +16,8 @@ __all__ = ["RateEstimator", "lowpass_coefficient", "estimate_rate"]
 def lowpass_coefficient(cutoff_hz: float, period: float) -> float:
     """a of y_n = y_{n−1} + a (x_n − y_{n−1}): the exact discretisation 1 − exp(−2π f_c T_c)
     of a first-order low-pass with cutoff `cutoff_hz`, sampled every `period`."""
+    if not (math.isfinite(period) and period > 0):
+        raise ValueError(f"controller period must be finite and > 0 s, got {period!r}")
     nyquist = 0.5 / period
     if not (math.isfinite(cutoff_hz) and 0 < cutoff_hz < nyquist):
         raise ValueError(

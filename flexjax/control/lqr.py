@@ -7,6 +7,7 @@ u = −g_q x − g_v ẋ with g_q = ω (√(ω² + 1/λ) − ω) and g_v = √(2
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -16,6 +17,10 @@ __all__ = ["lqr_gains"]
 def lqr_gains(omega: Array, weighting: float | Array) -> tuple[Array, Array]:
     """(g_q, g_v) per mode for natural frequencies `omega` (rad/s) and control weighting λ."""
     weighting = jnp.asarray(weighting)
+    if not isinstance(weighting, jax.core.Tracer) and not bool(
+        jnp.all(jnp.isfinite(weighting) & (weighting > 0))
+    ):
+        raise ValueError(f"weighting λ must be finite and > 0, got {weighting!r}")
     g_q = omega * (jnp.sqrt(omega**2 + 1 / weighting) - omega)
     g_v = jnp.sqrt(2 * g_q + 1 / weighting)
     return g_q, g_v

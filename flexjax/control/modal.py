@@ -96,6 +96,13 @@ class ModalGains:
     ) -> ModalGains:
         """Filter and synthesizer of `constants` with the gains (3, r_ctrl) given."""
         g_q, g_v = jnp.asarray(g_q), jnp.asarray(g_v)
+        for name, value in (("g_q", g_q), ("g_v", g_v)):
+            if value.ndim not in (1, 2) or (value.ndim == 2 and value.shape[0] != 3):
+                raise ValueError(
+                    f"{name} must have shape (r_ctrl,) or (3, r_ctrl), got shape {value.shape}"
+                )
+        if g_q.shape[-1] != g_v.shape[-1]:
+            raise ValueError(f"g_q {g_q.shape} and g_v {g_v.shape} disagree on r_ctrl")
         _check_gains("g_q", g_q)
         _check_gains("g_v", g_v)
         if velocity not in ("ideal", "estimated"):

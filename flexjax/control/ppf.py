@@ -41,6 +41,8 @@ class PPF:
         r_ctrl: int,
         zeta_f: float = PPF_DAMPING,
     ) -> PPF:
+        if not 0 < zeta_f < 1:
+            raise ValueError(f"PPF filter damping zeta_f must lie in (0, 1), got {zeta_f!r}")
         dtype = constants.omega.dtype
         gain = jnp.broadcast_to(jnp.asarray(gain, dtype), (3, r_ctrl))
         if not isinstance(gain, jax.core.Tracer):
