@@ -191,8 +191,8 @@ def measure_grad(batch: int = 256) -> dict:
     _, constants, drive, gains = workload()
     state0 = initial_states(constants, batch)
 
-    def deflection_sq(c, state, measurement, v_act, controller_state):
-        return jnp.sum(patch_deflection(c, state.q) ** 2)
+    def deflection_sq(c, sample):
+        return jnp.sum(patch_deflection(c, sample.state.q) ** 2)
 
     def loss(gain_vector, state):
         g = gains.replace(g_q=gain_vector[0], g_v=gain_vector[1])

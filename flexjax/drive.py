@@ -32,6 +32,15 @@ class Drive:
     dq: Array  # (N, 3, r)
     dv: Array  # (N, 3, r)
     beta_d_sq: Array  # (N, 3) β̇² at mid-step
+    since_stop: Array  # (N,) step start minus the end of the motion, s (< 0 while moving)
+
+    @classmethod
+    def at_rest(cls, n_steps: int, constants: ModelConstants) -> Drive:
+        """No rigid motion for `n_steps` plant steps: a platform that has already stopped
+        (every sample counts as residual)."""
+        z = jnp.zeros((n_steps, *constants.omega.shape), constants.omega.dtype)
+        since = jnp.arange(n_steps, dtype=constants.omega.dtype) * constants.dt
+        return cls(dq=z, dv=z, beta_d_sq=jnp.zeros((n_steps, 3), z.dtype), since_stop=since)
 
 
 @pytree_dataclass
@@ -47,6 +56,7 @@ class Scenario:
     mid: JointMotion
     samples: JointMotion
     t_samples: Array  # (N_c + 1,)
+    since_stop: Array  # (N,) plant step start minus the trajectory's motion_time, s
 
 
 def _gauss(dtype) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +101,10 @@ def make_scenario(
     if check:
         check_reachable(t_samples, samples)
         check_reachable(node_times, nodes)
-    return Scenario(nodes=nodes, mid=mid, samples=samples, t_samples=t_samples)
+    since_stop = step_start - trajectory.motion_time
+    return Scenario(
+        nodes=nodes, mid=mid, samples=samples, t_samples=t_samples, since_stop=since_stop
+    )
 
 
 def rigid_drive(scenario: Scenario, constants: ModelConstants) -> Drive:
@@ -114,4 +127,6 @@ def rigid_drive(scenario: Scenario, constants: ModelConstants) -> Drive:
     weight = dt * jnp.asarray(w01, dtype)[:, None, None]
     dq = jnp.einsum("nklr,klr->nlr", force, weight * response_q)
     dv = jnp.einsum("nklr,klr->nlr", force, weight * response_v)
-    return Drive(dq=dq, dv=dv, beta_d_sq=scenario.mid.beta_d**2)
+    return Drive(
+        dq=dq, dv=dv, beta_d_sq=scenario.mid.beta_d**2, since_stop=scenario.since_stop.astype(dtype)
+    )

@@ -32,6 +32,7 @@ from flexjax.plant import (
 )
 
 __all__ = [
+    "Sample",
     "SensorNoise",
     "TraceStep",
     "record_trace",
@@ -42,7 +43,20 @@ __all__ = [
     "RolloutResult",
 ]
 
-Record = Callable[[ModelConstants, PlantState, Measurement, Array, Any], Any]
+
+@pytree_dataclass
+class Sample:
+    """What happens at one control sample: what a `record` function may keep."""
+
+    state: PlantState  # at the sample, before the control period's plant steps
+    measurement: Measurement
+    v_cmd: Array  # (3, m) the controller's command
+    v_act: Array  # (3, m) the command after saturation, held until the next sample
+    controller_state: Any  # after the controller's update
+    since_stop: Array  # () time since the motion ended, s (< 0 while the platform moves)
+
+
+Record = Callable[[ModelConstants, Sample], Any]
 
 
 @pytree_dataclass
@@ -56,17 +70,17 @@ class TraceStep:
     w_patch: Array  # (3, m)
 
 
-def record_trace(constants, state, measurement, v_act, controller_state) -> TraceStep:
+def record_trace(constants: ModelConstants, sample: Sample) -> TraceStep:
     return TraceStep(
-        q=state.q,
-        q_dot=state.q_dot,
-        v_sensor=measurement.v_sensor,
-        v_act=v_act,
-        w_patch=patch_deflection(constants, state.q),
+        q=sample.state.q,
+        q_dot=sample.state.q_dot,
+        v_sensor=sample.measurement.v_sensor,
+        v_act=sample.v_act,
+        w_patch=patch_deflection(constants, sample.state.q),
     )
 
 
-def record_nothing(constants, state, measurement, v_act, controller_state) -> None:
+def record_nothing(constants: ModelConstants, sample: Sample) -> None:
     return None
 
 
@@ -121,7 +135,8 @@ def _sample_step(
         next_state, _ = substep(state, jax.tree.map(lambda x: x[0], drive))
     else:
         next_state, _ = jax.lax.scan(substep, state, drive)
-    out = record(constants, state, measurement, v_act, controller_state)
+    sample = Sample(state, measurement, v_cmd, v_act, controller_state, drive.since_stop[0])
+    out = record(constants, sample)
     return (next_state, controller_state), out
 
 

@@ -68,7 +68,9 @@ def test_measurement_time_is_the_sample_time(period):
     constants = model_constants(PlantParams(control_period=period))
     n_steps = 300
     zeros = jnp.zeros((n_steps, 3, 5))
-    drive = Drive(dq=zeros, dv=zeros, beta_d_sq=jnp.zeros((n_steps, 3)))
+    drive = Drive(
+        dq=zeros, dv=zeros, beta_d_sq=jnp.zeros((n_steps, 3)), since_stop=jnp.arange(n_steps) * 1e-4
+    )
     result = rollout_jit(
         constants, drive, clock_controller, initial_state=PlantState.zeros(constants)
     )

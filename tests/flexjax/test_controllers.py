@@ -148,7 +148,7 @@ def measurement(q, q_dot, t=0.0):
 
 def zero_drive(n=N_STEPS, r=5):
     zeros = jnp.zeros((n, 3, r))
-    return Drive(dq=zeros, dv=zeros, beta_d_sq=jnp.zeros((n, 3)))
+    return Drive(dq=zeros, dv=zeros, beta_d_sq=jnp.zeros((n, 3)), since_stop=jnp.arange(n) * 1e-4)
 
 
 def disturbance(seed=0, r=5):

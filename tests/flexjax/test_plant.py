@@ -38,7 +38,9 @@ LAMBDA_A = 6.6e10 * -180e-12 * 0.010 * (0.002 + 0.0002) / 2  # MODEL.md §5
 def still_drive(n_steps: int) -> Drive:
     """No rigid motion: zero forcing increments and β̇ = 0."""
     zeros = jnp.zeros((n_steps, 3, 5))
-    return Drive(dq=zeros, dv=zeros, beta_d_sq=jnp.zeros((n_steps, 3)))
+    return Drive(
+        dq=zeros, dv=zeros, beta_d_sq=jnp.zeros((n_steps, 3)), since_stop=jnp.arange(n_steps) * 1e-4
+    )
 
 
 def initial_state(q0: np.ndarray, v0: np.ndarray | None = None) -> PlantState:
@@ -232,7 +234,9 @@ def test_centrifugal_softening_lowers_the_frequency(fraction, tolerance):
     n = 2000
     beta_d_sq = fraction * OMEGA[0] ** 2
     zeros = jnp.zeros((n, 3, 5))
-    drive = Drive(dq=zeros, dv=zeros, beta_d_sq=jnp.full((n, 3), beta_d_sq))
+    drive = Drive(
+        dq=zeros, dv=zeros, beta_d_sq=jnp.full((n, 3), beta_d_sq), since_stop=jnp.arange(n) * 1e-4
+    )
     q0 = np.zeros((3, 5))
     q0[:, 0] = 1e-6
     result = rollout_jit(constants, drive, no_control, initial_state=initial_state(q0))
