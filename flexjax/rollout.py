@@ -140,6 +140,28 @@ def _sample_step(
     return (next_state, controller_state), out
 
 
+def _scan(body, carry, xs, n_samples: int, unroll: int, checkpoint_every: int | None):
+    """lax.scan over the samples; with `checkpoint_every` = k, an outer scan over chunks of
+    k samples whose inner scan is rematerialised in the backward pass (jax.checkpoint):
+    reverse mode then stores one carry per chunk plus one chunk's residuals, instead of
+    every sample's."""
+    if checkpoint_every is None:
+        return jax.lax.scan(body, carry, xs, unroll=unroll)
+    k = int(checkpoint_every)
+    if k < 1 or n_samples % k:
+        raise ValueError(
+            f"checkpoint_every={checkpoint_every!r} must be ≥ 1 and divide the {n_samples} samples"
+        )
+    chunks = jax.tree.map(lambda x: x.reshape(n_samples // k, k, *x.shape[1:]), xs)
+
+    @jax.checkpoint
+    def chunk(c, x):
+        return jax.lax.scan(body, c, x, unroll=unroll)
+
+    carry, recorded = jax.lax.scan(chunk, carry, chunks)
+    return carry, jax.tree.map(lambda y: y.reshape(n_samples, *y.shape[2:]), recorded)
+
+
 def _by_sample(drive: Drive, substeps: int) -> Drive:
     """(N, ...) → (N_c, substeps, ...)."""
     return jax.tree.map(lambda x: x.reshape(x.shape[0] // substeps, substeps, *x.shape[1:]), drive)
@@ -169,10 +191,12 @@ def rollout(
     record: Record = record_trace,
     unroll: int = 1,
     noise: SensorNoise | None = None,
+    checkpoint_every: int | None = None,
 ) -> RolloutResult:
     """One closed-loop rollout over the whole `drive` (N plant steps, N_c = N / substeps
     control samples). `controller` and `record` must be hashable functions when jitted
-    (pass them as static arguments)."""
+    (pass them as static arguments). `checkpoint_every` bounds the memory of reverse-mode
+    differentiation (see `_scan`)."""
     state = PlantState.zeros(constants) if initial_state is None else initial_state
     coefficients = step_coefficients(constants)
     xs = _by_sample(drive, constants.substeps)
@@ -185,8 +209,8 @@ def rollout(
             controller, record, constants, coefficients, controller_params, noise, carry, d, t, n
         )
 
-    (state, controller_state), recorded = jax.lax.scan(
-        body, (state, controller_state), (xs, times, index), unroll=unroll
+    (state, controller_state), recorded = _scan(
+        body, (state, controller_state), (xs, times, index), n_samples, unroll, checkpoint_every
     )
     return RolloutResult(state=state, controller_state=controller_state, recorded=recorded)
 
@@ -235,6 +259,7 @@ def rollout_batch(
     batched: Iterable[str] = ("initial_state",),
     unroll: int = 1,
     noise: SensorNoise | None = None,
+    checkpoint_every: int | None = None,
 ) -> RolloutResult:
     """B rollouts in one scan. Inputs named in `batched` (a subset of "constants",
     "drive", "controller_params", "controller_state", "initial_state") have a leading
@@ -317,7 +342,9 @@ def rollout_batch(
         return vmapped(c_in, coeffs_in, params_in, noise_in, carry, d, t, n)
 
     carry0 = (_to_last(state0), _to_last(cstate0))
-    (state, cstate), recorded = jax.lax.scan(body, carry0, (xs, times, index), unroll=unroll)
+    (state, cstate), recorded = _scan(
+        body, carry0, (xs, times, index), n_samples, unroll, checkpoint_every
+    )
     return RolloutResult(
         state=_to_first(state), controller_state=_to_first(cstate), recorded=_to_first(recorded)
     )
