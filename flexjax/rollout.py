@@ -262,8 +262,8 @@ def rollout_batch(
     checkpoint_every: int | None = None,
 ) -> RolloutResult:
     """B rollouts in one scan. Inputs named in `batched` (a subset of "constants",
-    "drive", "controller_params", "controller_state", "initial_state") have a leading
-    axis of B; the others are shared by all rollouts. Results have a leading axis of B
+    "drive", "controller_params", "controller_state", "initial_state", "noise") have a
+    leading axis of B; the others are shared by all rollouts. Results have a leading axis of B
     (`recorded`: (B, N_c, ...))."""
     batched = tuple(batched)
     unknown = set(batched) - set(_BATCHABLE)
