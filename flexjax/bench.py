@@ -27,7 +27,8 @@ import numpy as np
 
 HORIZON_S = 1.0
 DEFAULT_BATCHES = (256, 512, 1024, 2048)
-SHARDED_BATCHES = (1024, 2048, 4096)
+SHARDED_BATCHES = (256, 1024, 2048, 4096)
+SPEEDUP_BATCHES = (256, 1024)
 
 
 def _log(*args) -> None:
@@ -71,45 +72,33 @@ def initial_states(constants, batch: int, seed: int = 0):
     return PlantState(q=jnp.zeros_like(q_dot), q_dot=jnp.asarray(q_dot))
 
 
-def _forward_fn(constants, drive, gains):
+def _forward_fn(constants, drive, gains, mesh=None):
     from flexjax.control.modal import modal_feedback
     from flexjax.rollout import record_nothing, rollout_batch
 
     def forward(state0):
         result = rollout_batch(
-            constants,
-            drive,
-            modal_feedback,
-            gains,
-            None,
-            state0,
-            record_nothing,
-            batched=("initial_state",),
-        )
+            constants, drive, modal_feedback, gains, None, state0, record_nothing,
+            batched=("initial_state",), mesh=mesh,
+        )  # fmt: skip
         return result.state
 
     return forward
 
 
 def measure_plant(batches, devices: int = 1) -> dict:
-    """Steps/s at each batch size on `devices` host devices (shard_map over the batch)."""
+    """Steps/s at each batch size on `devices` host devices (rollout_batch with a mesh)."""
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
     _, constants, drive, gains = workload()
     n_steps = drive.dq.shape[0]
-    forward = _forward_fn(constants, drive, gains)
-    if devices > 1:
-        mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
-        fn = jax.jit(
-            jax.shard_map(forward, mesh=mesh, in_specs=(P("batch"),), out_specs=P("batch"))
-        )
-    else:
-        fn = jax.jit(forward)
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",)) if devices > 1 else None
+    fn = jax.jit(_forward_fn(constants, drive, gains, mesh))
     results = {}
     for batch in batches:
         state0 = initial_states(constants, batch)
-        if devices > 1:
+        if mesh is not None:
             state0 = jax.device_put(state0, NamedSharding(mesh, P("batch")))
         start = time.perf_counter()
         compiled = fn.lower(state0).compile()
@@ -143,7 +132,8 @@ def measure_sharded(devices: int, batches) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"sharded worker failed ({out.returncode}): {out.stderr[-2000:]}")
     sys.stderr.write(out.stderr)
-    return {int(k): v for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items()}
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    return {part: {int(k): v for k, v in rows.items()} for part, rows in report.items()}
 
 
 def measure_numpy(batch: int, n_steps: int = 200) -> float:
@@ -246,15 +236,20 @@ def run(quick: bool = False) -> dict:
     report["plant_steps_method"] = "one host device"
     if devices > 1:
         _log(f"JAX plant, {devices} host devices (subprocess):")
-        sharded = measure_sharded(devices, (1024, 2048) if quick else SHARDED_BATCHES)
+        worker = measure_sharded(devices, (256, 1024, 2048) if quick else SHARDED_BATCHES)
+        sharded, single_same = worker["sharded"], worker["single"]
         best = max(sharded, key=lambda b: sharded[b]["steps_per_s"])
         if sharded[best]["steps_per_s"] > report["plant_steps_per_s"]:
             report["plant_steps_per_s"], report["batch_size"] = sharded[best]["steps_per_s"], best
             report["plant_steps_method"] = (
-                f"batch sharded over {devices} host devices with shard_map "
-                f"(--xla_force_host_platform_device_count={devices})"
+                f"batch sharded over {devices} host devices with rollout_batch(mesh=...) "
+                f"(shard_map; --xla_force_host_platform_device_count={devices})"
             )
         report["batch_scan_sharded"] = {str(b): r["steps_per_s"] for b, r in sharded.items()}
+        for batch, row in single_same.items():
+            suffix = "" if batch == 1024 else f"_batch{batch}"
+            speedup = row["run_s"] / sharded[batch]["run_s"]
+            report[f"sharded_speedup_{devices}dev{suffix}"] = speedup
     _log("NumPy RK4 ...")
     report["numpy_rk4_steps_per_s"] = measure_numpy(
         report["batch_size"], n_steps=50 if quick else 200
@@ -300,7 +295,10 @@ def main(argv: list[str] | None = None) -> None:
     jax.config.update("jax_enable_x64", not args.float32)
     if args.worker_devices:
         batches = tuple(int(b) for b in args.batches.split(","))
-        print(json.dumps(measure_plant(batches, devices=args.worker_devices)))
+        sharded = measure_plant(batches, devices=args.worker_devices)
+        # One device of the same process, for the speedup at equal batch (issue 8).
+        single = measure_plant(tuple(b for b in SPEEDUP_BATCHES if b in batches), devices=1)
+        print(json.dumps({"sharded": sharded, "single": single}))
         return
     report = run(quick=args.quick)
     print(

@@ -260,12 +260,25 @@ def rollout_batch(
     unroll: int = 1,
     noise: SensorNoise | None = None,
     checkpoint_every: int | None = None,
+    mesh: jax.sharding.Mesh | None = None,
+    mesh_axis: str = "batch",
 ) -> RolloutResult:
     """B rollouts in one scan. Inputs named in `batched` (a subset of "constants",
     "drive", "controller_params", "controller_state", "initial_state", "noise") have a
     leading axis of B; the others are shared by all rollouts. Results have a leading axis of B
-    (`recorded`: (B, N_c, ...))."""
+    (`recorded`: (B, N_c, ...)).
+
+    With a `mesh`, the batch is split over its `mesh_axis` (`jax.shard_map`: each device
+    runs its share of the rollouts, shared inputs are replicated); B must be a multiple of
+    the axis size. Results are then sharded along axis 0 (`NamedSharding(mesh,
+    P(mesh_axis))`). With a one-device mesh this is the unsharded computation.
+    """
     batched = tuple(batched)
+    if mesh is not None:
+        return _sharded_rollout_batch(
+            mesh, mesh_axis, constants, drive, controller, controller_params, controller_state,
+            initial_state, record, batched, unroll, noise, checkpoint_every,
+        )  # fmt: skip
     unknown = set(batched) - set(_BATCHABLE)
     if unknown:
         raise ValueError(f"cannot batch {sorted(unknown)}; choose among {_BATCHABLE}")
@@ -348,3 +361,45 @@ def rollout_batch(
     return RolloutResult(
         state=_to_first(state), controller_state=_to_first(cstate), recorded=_to_first(recorded)
     )
+
+
+def _sharded_rollout_batch(
+    mesh, axis, constants, drive, controller, controller_params, controller_state,
+    initial_state, record, batched, unroll, noise, checkpoint_every,
+) -> RolloutResult:  # fmt: skip
+    from jax.sharding import PartitionSpec
+
+    if initial_state is None and "initial_state" in batched:
+        raise ValueError("initial_state is named in batched but is None")
+    named = dict(
+        constants=constants,
+        drive=drive,
+        controller_params=controller_params,
+        controller_state=controller_state,
+        initial_state=initial_state,
+        noise=noise,
+    )
+    size = _batch_size(named, batched)
+    devices = mesh.shape[axis]
+    if size % devices:
+        raise ValueError(
+            f"batch size {size} is not a multiple of the {devices} devices of mesh axis {axis!r}"
+        )
+    order = (
+        "constants",
+        "drive",
+        "controller_params",
+        "controller_state",
+        "initial_state",
+        "noise",
+    )
+    specs = tuple(PartitionSpec(axis) if name in batched else PartitionSpec() for name in order)
+
+    def local(c, d, p, s, i, n):
+        return rollout_batch(
+            c, d, controller, p, s, i, record, batched=batched, unroll=unroll, noise=n,
+            checkpoint_every=checkpoint_every,
+        )  # fmt: skip
+
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=PartitionSpec(axis))
+    return sharded(*(named[name] for name in order))
