@@ -107,6 +107,7 @@ def make_scenario(
     )
 
 
+@jax.jit
 def rigid_drive(scenario: Scenario, constants: ModelConstants) -> Drive:
     """Forcing increments of `scenario` for the plant `constants` (pure JAX; vmap it over
     a batch of constants or scenarios)."""
