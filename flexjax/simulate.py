@@ -46,6 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--weighting", type=float, default=3.39e-3, help="LQR weighting λ (IMSC, EMC)")
     p.add_argument(
+        "--gains",
+        default=None,
+        metavar="FILE",
+        help="tuned modal gains (JSON of flexjax.gains_file, e.g. from train.tune): modal "
+        "feedback with these g_q, g_v (--controller none, emc or imsc)",
+    )
+    p.add_argument(
         "--noise", type=float, default=0.0, help="sensor noise σ in V (seeded by --seed)"
     )
     p.add_argument("--delay", type=int, default=0, help="controller delay in whole samples")
@@ -97,6 +104,8 @@ def _controller(args, constants, drive):
     from flexjax.control import ModalGains, constant_voltage, delayed, delayed_init, make_controller
     from flexjax.control.emc import OnlineEMC
 
+    if args.gains is not None:
+        return _tuned_controller(args, constants)
     if args.controller == "constant":
         volts = jnp.full((3, constants.n_patches), args.voltage, dtype=constants.omega.dtype)
         setup = (constant_voltage, volts, None, {"name": "constant", "voltage_V": args.voltage})
@@ -120,6 +129,36 @@ def _controller(args, constants, drive):
         controller = delayed(controller)
         description = dict(description, delay_samples=args.delay)
     return controller, params, state, description, modal_filter
+
+
+def _tuned_controller(args, constants):
+    """Modal feedback with the gains of `args.gains` (refused if tuned for another plant)."""
+    from flexjax.control import delayed, delayed_init, modal_feedback
+    from flexjax.gains_file import load_gains
+
+    if args.controller not in ("none", "emc", "imsc"):
+        raise ValueError(
+            f"--gains sets modal gains; it cannot be used with --controller {args.controller}"
+        )
+    tuned = load_gains(args.gains, constants)
+    params = tuned.modal_gains(constants, velocity=args.velocity)
+    state = params.init_state()
+    description = {
+        "name": tuned.name,
+        "gains_file": str(args.gains),
+        "gains_library_version": tuned.library_version,
+        "velocity": args.velocity,
+        "tuned_velocity": tuned.velocity,
+        "r_ctrl": tuned.r_ctrl,
+        "g_q": tuned.g_q.tolist(),
+        "g_v": tuned.g_v.tolist(),
+    }
+    controller = modal_feedback
+    if args.delay:
+        state = delayed_init(state, args.delay, constants.n_patches, constants.omega.dtype)
+        controller = delayed(controller)
+        description = dict(description, delay_samples=args.delay)
+    return controller, params, state, description, params.filter
 
 
 def _r_ctrl(args) -> int:

@@ -1,0 +1,171 @@
+"""The differentiable cost of `flexjax.objective` against hand-computed values on
+constructed samples: deflection and energy terms, phase split, settling weight, effort,
+and the saturation penalty (zero below V_sat, with a nonzero gradient above)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from flexjax.control.base import Measurement
+from flexjax.objective import CostRecord, ObjectiveWeights, sample_cost
+from flexjax.plant import PlantState
+from flexjax.rollout import Sample
+
+M = 3  # patches per link
+R = 5  # simulated modes
+
+
+def make_sample(constants, q=None, q_dot=None, v_cmd=None, since_stop=-0.1) -> Sample:
+    """A sample with the given state and command; v_act is the clipped command."""
+    z = np.zeros((3, R))
+    q = jnp.asarray(z if q is None else q)
+    q_dot = jnp.asarray(z if q_dot is None else q_dot)
+    v_cmd = jnp.zeros((3, M)) if v_cmd is None else jnp.asarray(v_cmd, dtype=float)
+    v_sat = constants.v_saturation
+    measurement = Measurement(
+        t=jnp.asarray(0.0),
+        v_sensor=jnp.zeros((3, M)),
+        v_sensor_rate=jnp.zeros((3, M)),
+        q=q,
+        q_dot=q_dot,
+    )
+    return Sample(
+        state=PlantState(q=q, q_dot=q_dot),
+        measurement=measurement,
+        v_cmd=v_cmd,
+        v_act=jnp.clip(v_cmd, -v_sat, v_sat),
+        controller_state=None,
+        since_stop=jnp.asarray(since_stop),
+    )
+
+
+def period(constants) -> float:
+    return constants.dt * constants.substeps
+
+
+ONLY_VIBRATION = dict(effort=0.0, saturation=0.0)
+
+
+def test_deflection_term_by_hand(constants):
+    weights = ObjectiveWeights(**ONLY_VIBRATION)
+    q = np.zeros((3, R))
+    q[0, 0], q[1, 1], q[2, 4] = 2e-5, -1e-5, 3e-6
+    shapes = np.asarray(constants.patch_shapes)  # (3, m, r): Y_j at the patch centres
+    w = np.array([[shapes[i, k] @ q[i] for k in range(M)] for i in range(3)])
+    expected = np.mean((w / 1e-5) ** 2) * period(constants)
+    got = sample_cost(weights, constants, make_sample(constants, q=q))
+    np.testing.assert_allclose(float(got), expected, rtol=1e-13)
+    assert expected > 0
+
+
+def test_energy_term_by_hand(constants):
+    weights = ObjectiveWeights(vibration="energy", energy_ref=2e-5, **ONLY_VIBRATION)
+    q = np.full((3, R), 1e-6)
+    q_dot = np.full((3, R), 2e-3)
+    omega = np.asarray(constants.omega)
+    expected = np.sum(omega**2 * q**2 + q_dot**2) / 2e-5 * period(constants)
+    got = sample_cost(weights, constants, make_sample(constants, q=q, q_dot=q_dot))
+    np.testing.assert_allclose(float(got), expected, rtol=1e-13)
+
+
+@pytest.mark.parametrize(
+    "since_stop, factor",
+    [
+        (-0.2, 2.0),  # moving: the motion weight
+        (-1e-9, 2.0),
+        (0.0, 3.0),  # the stop itself is residual, no settling weight yet
+        (0.05, 3.0 * (1 + 0.5 * 0.5)),  # residual × (1 + settling · t / τ_s)
+        (0.2, 3.0 * (1 + 0.5 * 2.0)),
+    ],
+)
+def test_phase_split_and_settling_weight(constants, since_stop, factor):
+    weights = ObjectiveWeights(
+        motion=2.0, residual=3.0, settling=0.5, settling_time_s=0.1, **ONLY_VIBRATION
+    )
+    unit = ObjectiveWeights(motion=1.0, residual=1.0, settling=0.0, **ONLY_VIBRATION)
+    q = np.zeros((3, R))
+    q[1, 0] = 1e-5
+    base = float(sample_cost(unit, constants, make_sample(constants, q=q, since_stop=-1.0)))
+    got = float(sample_cost(weights, constants, make_sample(constants, q=q, since_stop=since_stop)))
+    np.testing.assert_allclose(got, factor * base, rtol=1e-13)
+
+
+def test_effort_term_by_hand(constants):
+    weights = ObjectiveWeights(effort=0.1, voltage_ref_v=10.0, saturation=0.0)
+    volts = np.array([[5.0, -5.0, 0.0], [10.0, 0.0, 0.0], [0.0, 0.0, 20.0]])
+    expected = 0.1 * np.mean((volts / 10.0) ** 2) * period(constants)
+    got = sample_cost(weights, constants, make_sample(constants, v_cmd=volts))
+    np.testing.assert_allclose(float(got), expected, rtol=1e-13)
+
+
+def test_saturation_penalty_only_above_v_sat(constants):
+    weights = ObjectiveWeights(effort=0.0, saturation=2.0, voltage_ref_v=10.0)
+    v_sat = float(constants.v_saturation)
+    below = np.full((3, M), 0.99 * v_sat)
+    below[0, 0] = -0.99 * v_sat
+    assert float(sample_cost(weights, constants, make_sample(constants, v_cmd=below))) == 0.0
+    above = np.zeros((3, M))
+    above[0, 1] = v_sat + 10.0
+    above[2, 2] = -(v_sat + 20.0)
+    expected = 2.0 * np.mean((np.maximum(np.abs(above) - v_sat, 0) / 10.0) ** 2)
+    got = float(sample_cost(weights, constants, make_sample(constants, v_cmd=above)))
+    np.testing.assert_allclose(got, expected * period(constants), rtol=1e-13)
+
+
+def test_saturation_penalty_gradient(constants):
+    """The penalty acts on the command: above V_sat its gradient is nonzero (where the
+    clipped voltage's is zero), below it is exactly zero."""
+    weights = ObjectiveWeights(effort=0.0, saturation=1.0, voltage_ref_v=10.0)
+    v_sat = float(constants.v_saturation)
+
+    def cost(v_cmd):
+        return sample_cost(weights, constants, make_sample(constants, v_cmd=v_cmd))
+
+    volts = np.zeros((3, M))
+    volts[0, 0], volts[1, 1], volts[2, 2] = v_sat + 10.0, -(v_sat + 5.0), 0.5 * v_sat
+    grad = np.asarray(jax.grad(cost)(jnp.asarray(volts)))
+    n = 3 * M
+    scale = period(constants) * 2 / (10.0**2 * n)
+    np.testing.assert_allclose(grad[0, 0], scale * 10.0, rtol=1e-12)
+    np.testing.assert_allclose(grad[1, 1], -scale * 5.0, rtol=1e-12)
+    mask = np.ones((3, M), bool)
+    mask[0, 0] = mask[1, 1] = False
+    assert np.all(grad[mask] == 0.0)
+
+
+def test_terms_add_up(constants):
+    weights = ObjectiveWeights()
+    q = np.zeros((3, R))
+    q[0, 0] = 1e-5
+    volts = np.zeros((3, M))
+    volts[0, 0] = 200.0
+    parts = [
+        ObjectiveWeights(effort=0.0, saturation=0.0),
+        ObjectiveWeights(motion=0.0, residual=0.0, saturation=0.0),
+        ObjectiveWeights(motion=0.0, residual=0.0, effort=0.0),
+    ]
+    sample = make_sample(constants, q=q, v_cmd=volts)
+    total = float(sample_cost(weights, constants, sample))
+    pieces = [float(sample_cost(w, constants, sample)) for w in parts]
+    assert all(p > 0 for p in pieces)
+    np.testing.assert_allclose(total, sum(pieces), rtol=1e-13)
+
+
+def test_cost_record_is_sample_cost_and_hashable(constants):
+    weights = ObjectiveWeights(effort=0.3)
+    record = CostRecord(weights)
+    sample = make_sample(constants, q=np.full((3, R), 1e-6), v_cmd=np.ones((3, M)))
+    assert float(record(constants, sample)) == float(sample_cost(weights, constants, sample))
+    assert hash(record) == hash(CostRecord(ObjectiveWeights(effort=0.3)))
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"motion": -1.0}, {"effort": float("inf")}, {"voltage_ref_v": 0.0}, {"vibration": "rms"}],
+)
+def test_weights_are_validated(changes):
+    with pytest.raises(ValueError):
+        ObjectiveWeights(**changes)

@@ -1,0 +1,756 @@
+"""Tune EMC gains by gradient descent through whole closed-loop trajectories.
+
+    python -m train.tune [--out results/tune/gains.json] [--json table.json] [--quick]
+
+Starting from the paper-simulation EMC (MODEL.md §6: λ = 3.39e−3, ratios from the
+uncontrolled paper circle), it tunes the mode-1 gains of each link and the EMC ratios
+(`flexjax.tuning.EMCTuning`, log-parametrised) with Adam on the loss of
+`flexjax.objective` (default `ObjectiveWeights`), averaged over a robust batch:
+
+- scenarios: the paper circle itself, circle variants, random smooth trajectories and
+  point-to-point moves (`flexjax.tuning.ScenarioMix`), half of them starting from a
+  random modal velocity;
+- plant draws: ω ±5 %, ζ ±20 %, λ_s and λ_a ±10 % (uniform, per link and mode;
+  `flexjax.tuning.PlantTolerances`); every member's forcing uses its own plant.
+
+Training, validation (early stopping) and held-out test sets use disjoint seeds (seed,
+seed + 1000, seed + 2000). The controller always uses the *nominal* plant's modal filter
+and synthesizer and the "ideal" modal velocity (exact sensor rate, MODEL.md §6) — for
+paper EMC, IMSC and tuned EMC alike, so the comparison is like for like; the RL benchmark
+uses "estimated" velocity instead. Float64.
+
+Default profile: 1.3 s scenarios (1.0 s of motion, 0.3 s rest); training 12 scenarios
+× 2 plant draws = 24 rollouts, validation 6 × 2, held-out test 8 × 2; 50 Adam steps at
+learning rate 0.1 (cosine decay to 0.01), gradient norm clipped at 1, validation every 5
+steps (patience 4), `checkpoint_every` = 50. About 45 s on 2 CPU cores. `--quick`: 0.5 s
+scenarios, 4 / 2 / 3 rollouts, 6 steps (about 20 s).
+
+Writes the gains (`--out`, atomic JSON, `flexjax.gains_file`; load them with
+`python -m flexjax.simulate --gains FILE`), `loss_curve.png` and `table.md` beside it,
+and with `--json` the held-out table as {"held_out": {NAME: {METRIC: value}}} for NAME
+in paper_emc, imsc, tuned_emc (tuned_imsc or tuned_weighting with `--parametrisation`)
+and the metric keys of MODEL.md §7 (mean over the held-out members, spread as KEY.std)
+plus `loss`. `bench_keys()` gives the benchmark's tuning keys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "CONTROLLER_NAMES",
+    "DEFAULT_OUT",
+    "Profile",
+    "PROFILES",
+    "bench_keys",
+    "build_parser",
+    "evaluate",
+    "main",
+    "markdown_table",
+]
+
+DEFAULT_OUT = "results/tune/gains.json"
+CONTROLLER_NAMES = ("paper_emc", "imsc", "tuned_emc")
+TABLE_KEYS = (
+    "loss",
+    "rms_motion_mm",
+    "rms_residual_mm",
+    "peak_residual_mm",
+    "settling_s",
+    "reduction_mode1_pct",
+    "reduction_mode2_pct",
+    "v_peak",
+    "v_rms",
+    "control_energy",
+    "vib_energy",
+)
+VALIDATION_SEED_OFFSET = 1000
+TEST_SEED_OFFSET = 2000
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+    """Sizes of one run: scenarios × plant draws per set, horizon, optimizer."""
+
+    horizon_s: float
+    rest_s: float
+    train_scenarios: int
+    train_plants: int
+    validation_scenarios: int
+    validation_plants: int
+    test_scenarios: int
+    test_plants: int
+    steps: int
+    learning_rate: float
+    eval_every: int
+    patience: int
+    checkpoint_every: int | None
+
+
+PROFILES = {
+    "default": Profile(
+        horizon_s=1.3,
+        rest_s=0.3,
+        train_scenarios=12,
+        train_plants=2,
+        validation_scenarios=6,
+        validation_plants=2,
+        test_scenarios=8,
+        test_plants=2,
+        steps=50,
+        learning_rate=0.1,
+        eval_every=5,
+        patience=4,
+        checkpoint_every=50,
+    ),
+    "quick": Profile(
+        horizon_s=0.5,
+        rest_s=0.2,
+        train_scenarios=4,
+        train_plants=1,
+        validation_scenarios=2,
+        validation_plants=1,
+        test_scenarios=3,
+        test_plants=1,
+        steps=6,
+        learning_rate=0.1,
+        eval_every=2,
+        patience=2,
+        checkpoint_every=50,
+    ),
+}
+
+
+# --------------------------------------------------------------------------- setup
+
+
+@dataclasses.dataclass
+class Problem:
+    """Everything a run needs, built once."""
+
+    params: Any  # PlantParams
+    constants: Any  # ModelConstants, nominal
+    paper_emc: Any  # ModalGains
+    paper_ratios: np.ndarray  # (3, r_ctrl)
+    imsc: Any  # ModalGains
+    batches: dict[str, Any]  # "train", "validation", "test" → RobustBatch
+    members: dict[str, list]  # same keys → list[Member]
+    trajectories: dict[str, list]  # same keys → trajectories
+    mix: Any  # ScenarioMix
+    tolerances: Any  # PlantTolerances
+
+
+def build_problem(profile: Profile, seed: int) -> Problem:
+    """The nominal plant, the starting gains and the three scenario batches."""
+    import flexjax as fj
+    from flexjax.control.emc import imsc_gains
+    from flexjax.control.presets import SIMULATION_WEIGHTING, paper_simulation_emc
+    from flexjax.tuning import (
+        PlantTolerances,
+        ScenarioMix,
+        build_batch,
+        draw_plants,
+        sample_trajectories,
+    )
+
+    params = fj.preset("paper-simulation")
+    constants = fj.model_constants(params)
+    r_ctrl = params.modal.r_ctrl
+    scenario = fj.make_scenario(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
+    paper_emc, ratios = paper_simulation_emc(constants, fj.rigid_drive(scenario, constants), r_ctrl)
+    imsc = imsc_gains(constants, r_ctrl, SIMULATION_WEIGHTING)
+    mix = ScenarioMix(rest_s=profile.rest_s)
+    tolerances = PlantTolerances()
+    sizes = {
+        "train": (profile.train_scenarios, profile.train_plants, 0),
+        "validation": (
+            profile.validation_scenarios,
+            profile.validation_plants,
+            VALIDATION_SEED_OFFSET,
+        ),
+        "test": (profile.test_scenarios, profile.test_plants, TEST_SEED_OFFSET),
+    }
+    batches, members, trajectories = {}, {}, {}
+    for name, (n_scenarios, n_plants, offset) in sizes.items():
+        s = seed + offset
+        trajs = sample_trajectories(
+            s, n_scenarios, profile.horizon_s, mix, include_paper_circle=name == "train"
+        )
+        plants = draw_plants(constants, jax.random.key(s), n_plants, tolerances)
+        batches[name], members[name] = build_batch(
+            params.geometry, constants, trajs, plants, s, profile.horizon_s, mix
+        )
+        trajectories[name] = trajs
+    return Problem(
+        params, constants, paper_emc, np.asarray(ratios), imsc, batches, members, trajectories, mix,
+        tolerances,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def _evaluation_rollout(weights, checkpoint_every):
+    """Jitted (gains, batch) → (trace, per-member loss) for a held-out batch."""
+    from flexjax.control.modal import modal_feedback
+    from flexjax.objective import sample_cost
+    from flexjax.rollout import record_trace, rollout_batch
+
+    def record(constants, sample):
+        return record_trace(constants, sample), sample_cost(weights, constants, sample)
+
+    @jax.jit
+    def run(gains, batch):
+        result = rollout_batch(
+            batch.constants,
+            batch.drive,
+            modal_feedback,
+            gains,
+            gains.init_state(),
+            batch.initial_state,
+            record,
+            batched=batch.batched,
+        )
+        trace, cost = result.recorded
+        return trace, jnp.sum(cost, axis=-1)
+
+    return run
+
+
+def evaluate(
+    controllers: dict[str, Any], batch, members, constants, weights
+) -> dict[str, dict[str, Any]]:
+    """Metrics (MODEL.md §7, `flexjax.metrics.summarize` of the members) and `loss` of
+    each controller (ModalGains) on `batch`; references from the uncontrolled runs of the
+    same members (zero gains: the same rollout, no control)."""
+    from flexjax.metrics import batch_metrics, reference_from_uncontrolled, summarize
+
+    run = _evaluation_rollout(weights, None)
+    some = next(iter(controllers.values()))
+    off = some.replace(g_q=jnp.zeros_like(some.g_q), g_v=jnp.zeros_like(some.g_v))
+    omega = np.asarray(batch.constants.omega)  # (B, 3, r)
+    probe = np.asarray(constants.probe_shapes)
+    n = batch.n_samples
+    t = np.arange(n) * constants.dt * constants.substeps
+    ends = [m.motion_end_s for m in members]
+
+    def arrays(gains):
+        trace, losses = jax.device_get(run(gains, batch))
+        w_s = np.asarray(gains.filter)
+        q_hat = np.einsum("lkm,bnlm->bnlk", w_s, np.asarray(trace.v_sensor))
+        return trace, q_hat, np.asarray(losses)
+
+    unc, unc_hat, _ = arrays(off)
+    references = [
+        reference_from_uncontrolled(
+            t,
+            np.asarray(unc.q[b]),
+            unc_hat[b],
+            probe_shapes=probe,
+            motion_end_s=ends[b],
+            frequencies_hz=omega[b, :, :2] / (2 * math.pi),
+        )
+        for b in range(batch.size)
+    ]
+    out = {}
+    for name, gains in controllers.items():
+        trace, q_hat, losses = arrays(gains)
+        runs = batch_metrics(
+            t,
+            np.asarray(trace.q),
+            np.asarray(trace.q_dot),
+            np.asarray(trace.v_act),
+            np.asarray(trace.w_patch),
+            q_hat,
+            omega=omega,
+            probe_shapes=probe,
+            motion_end_s=ends,
+            reference=references,
+        )
+        for r, loss in zip(runs, losses, strict=True):
+            r["loss"] = None if r["diverged"] else float(loss)
+        out[name] = summarize(runs)
+    return out
+
+
+def _fmt(value: float | None) -> str:
+    if value is None:
+        return "—"
+    if math.isinf(value):
+        return "inf"
+    return f"{value:.4g}"
+
+
+def markdown_table(
+    table: dict[str, dict[str, Any]], keys=TABLE_KEYS, tuned: str = "tuned_emc"
+) -> str:
+    """Rows: metric keys; columns: controllers, as mean ± std, then `tuned` vs paper EMC."""
+    names = list(table)
+    lines = [
+        "| metric | " + " | ".join(names) + f" | {tuned} vs paper_emc |",
+        "|---" * (len(names) + 2) + "|",
+    ]
+    for key in keys:
+        cells = []
+        for name in names:
+            mean, std = table[name].get(key), table[name].get(f"{key}.std")
+            cells.append(
+                _fmt(mean) if std is None or mean is None else f"{_fmt(mean)} ± {_fmt(std)}"
+            )
+        a, b = table.get("paper_emc", {}).get(key), table.get(tuned, {}).get(key)
+        change = "—"
+        if a is not None and b is not None and math.isfinite(a) and math.isfinite(b) and a != 0:
+            change = f"{100 * (b - a) / abs(a):+.1f} %"
+        lines.append(f"| `{key}` | " + " | ".join(cells) + f" | {change} |")
+    n = {name: (table[name]["n_runs"], table[name]["n_diverged"]) for name in names}
+    lines.append("")
+    lines.append(
+        "held-out members (runs / diverged): "
+        + ", ".join(f"{k} {r}/{d}" for k, (r, d) in n.items())
+    )
+    return "\n".join(lines)
+
+
+def _json_value(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return "inf" if value > 0 else "-inf" if value < 0 else "nan"
+    return value
+
+
+def held_out_json(table: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """{"held_out": {NAME: {METRIC: value}}}: headline keys, their .std, n_runs, n_diverged."""
+    from flexjax.metrics import METRIC_KEYS
+
+    keys = ("loss", *METRIC_KEYS)
+    out = {}
+    for name, summary in table.items():
+        row = {}
+        for key in keys:
+            row[key] = _json_value(summary.get(key))
+            row[f"{key}.std"] = _json_value(summary.get(f"{key}.std"))
+        row["n_runs"] = summary["n_runs"]
+        row["n_diverged"] = summary["n_diverged"]
+        out[name] = row
+    return {"held_out": out}
+
+
+def write_loss_curve(result, path: Path, title: str) -> Path:
+    """Training loss per step, validation loss at its evaluations, rejected steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    steps = [0] + [r.step for r in result.history if r.accepted]
+    losses = [result.initial_loss] + [r.loss for r in result.history if r.accepted]
+    ax.plot(steps, losses, "C0.-", lw=1, ms=3, label="training loss")
+    val = [(0, result.initial_validation)] if result.initial_validation is not None else []
+    val += [(r.step, r.validation) for r in result.history if r.validation is not None]
+    if val:
+        ax.plot(*zip(*val, strict=True), "C1o-", ms=4, label="validation loss")
+    for r in result.rejected:
+        ax.axvline(r.step, color="C3", lw=0.8, ls=":")
+    if result.rejected:
+        ax.plot([], [], color="C3", ls=":", label="rejected step (non-finite)")
+    ax.axvline(
+        result.best_step, color="k", lw=0.8, ls="--", label=f"best (step {result.best_step})"
+    )
+    ax.set_yscale("log")
+    ax.set_xlabel("Adam step")
+    ax.set_ylabel("loss (flexjax.objective, mean over batch)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of `python -m train.tune`."""
+    p = argparse.ArgumentParser(prog="python -m train.tune", description=__doc__.splitlines()[0])
+    p.add_argument("--out", default=DEFAULT_OUT, help=f"tuned gains JSON (default {DEFAULT_OUT})")
+    p.add_argument("--json", default=None, help="also write the held-out table as JSON here")
+    p.add_argument("--quick", action="store_true", help="tiny profile for CI (< 60 s)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="training seed (validation +1000, test +2000)"
+    )
+    p.add_argument(
+        "--parametrisation",
+        choices=("emc", "imsc", "weighting"),
+        default="emc",
+        help="what is tuned (flexjax.tuning): EMC gains and ratios, all IMSC gains, or λ",
+    )
+    p.add_argument("--steps", type=int, default=None, help="Adam steps (profile default)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate (profile default)")
+    p.add_argument(
+        "--schedule",
+        choices=("constant", "cosine", "exponential", "warmup_cosine"),
+        default="cosine",
+        help="learning-rate schedule",
+    )
+    p.add_argument("--warmup", type=int, default=0, help="warm-up steps (warmup_cosine)")
+    p.add_argument(
+        "--clip", type=float, default=1.0, help="gradient global-norm clip (0: no clipping)"
+    )
+    p.add_argument("--optimizer", choices=("adam", "sgd"), default="adam")
+    p.add_argument("--horizon", type=float, default=None, help="scenario length in s")
+    p.add_argument("--train-scenarios", type=int, default=None)
+    p.add_argument("--plants", type=int, default=None, help="plant draws per training scenario")
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=None,
+        help="control samples per rematerialised chunk in reverse mode (0: off; must divide "
+        "the samples of the horizon)",
+    )
+    p.add_argument("--eval-every", type=int, default=None, help="steps between validations")
+    p.add_argument("--patience", type=int, default=None, help="validations without improvement")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _profile(args) -> Profile:
+    profile = PROFILES["quick" if args.quick else "default"]
+    changes = {
+        "steps": args.steps,
+        "learning_rate": args.lr,
+        "horizon_s": args.horizon,
+        "train_scenarios": args.train_scenarios,
+        "train_plants": args.plants,
+        "eval_every": args.eval_every,
+        "patience": args.patience,
+    }
+    profile = dataclasses.replace(profile, **{k: v for k, v in changes.items() if v is not None})
+    if args.checkpoint_every is not None:
+        profile = dataclasses.replace(profile, checkpoint_every=args.checkpoint_every or None)
+    return profile
+
+
+def _parametrisation(name: str, ratios: np.ndarray):
+    from flexjax.tuning import EMCTuning, IMSCTuning, WeightingTuning
+
+    if name == "emc":
+        return EMCTuning()
+    if name == "imsc":
+        return IMSCTuning()
+    return WeightingTuning(ratios=tuple(map(tuple, ratios.tolist())))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Tune, write the gains, the loss curve and the held-out table."""
+    args = build_parser().parse_args(argv)
+    start = time.perf_counter()
+    # A script may set JAX's configuration; the library never does (MODEL.md §9).
+    jax.config.update("jax_enable_x64", True)
+    import flexjax
+    from flexjax.gains_file import save_gains
+    from flexjax.objective import ObjectiveWeights
+    from flexjax.tuning import OptimizerConfig, describe_trajectory, make_loss, optimize
+
+    try:
+        profile = _profile(args)
+        config = OptimizerConfig(
+            steps=profile.steps,
+            optimizer=args.optimizer,
+            learning_rate=profile.learning_rate,
+            schedule=args.schedule,
+            warmup_steps=args.warmup,
+            clip_norm=args.clip or None,
+            eval_every=profile.eval_every,
+            patience=profile.patience,
+        )
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
+    log(f"building scenarios ({'quick' if args.quick else 'default'} profile) ...")
+    problem = build_problem(profile, args.seed)
+    weights = ObjectiveWeights()
+    parametrisation = _parametrisation(args.parametrisation, problem.paper_ratios)
+    start_gains = problem.paper_emc
+    params0 = parametrisation.init(start_gains)
+    try:
+        loss = make_loss(parametrisation, start_gains, weights, profile.checkpoint_every)
+        train, validation = problem.batches["train"], problem.batches["validation"]
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        forward = jax.jit(loss)
+        log(
+            f"train {train.size} members × {train.n_samples} samples, validation "
+            f"{validation.size}, test {problem.batches['test'].size}; compiling ..."
+        )
+        value_and_grad(params0, train)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.steps, desc="tuning", unit="step", file=sys.stderr)
+    rejected: list[str] = []
+
+    def progress(record) -> None:
+        if not record.accepted:
+            message = f"step {record.step} rejected: {record.reason} (update scale now {record.step_scale * config.backtrack:g})"
+            rejected.append(message)
+            (bar.write if bar is not None else log)(message)
+        if bar is not None:
+            bar.update(1)
+            post = {"loss": f"{record.loss:.4g}"}
+            if record.validation is not None:
+                post["val"] = f"{record.validation:.4g}"
+            bar.set_postfix(post)
+
+    tune_start = time.perf_counter()
+    result = optimize(
+        lambda p: value_and_grad(p, train),
+        params0,
+        config,
+        validate=lambda p: forward(p, validation),
+        callback=progress,
+    )
+    tune_s = time.perf_counter() - tune_start
+    if bar is not None:
+        bar.close()
+    tuned = parametrisation.gains(result.params, start_gains)
+    log(
+        f"stopped: {result.stopped}; best step {result.best_step}; training loss "
+        f"{result.initial_loss:.5g} → {result.final_loss:.5g}; validation "
+        f"{result.initial_validation:.5g} → {result.best_validation:.5g}; "
+        f"{len(result.rejected)} rejected step(s); {tune_s:.1f} s"
+    )
+
+    log("evaluating on held-out scenarios ...")
+    test = problem.batches["test"]
+    tuned_name = f"tuned_{args.parametrisation}"  # tuned_emc by default
+    controllers = {"paper_emc": problem.paper_emc, "imsc": problem.imsc, tuned_name: tuned}
+    table = evaluate(controllers, test, problem.members["test"], problem.constants, weights)
+
+    configuration = {
+        "command": "python -m train.tune " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "profile": dataclasses.asdict(profile),
+        "seeds": {
+            "train": args.seed,
+            "validation": args.seed + VALIDATION_SEED_OFFSET,
+            "test": args.seed + TEST_SEED_OFFSET,
+        },
+        "velocity": "ideal",
+        "dtype": "float64",
+        "plant_preset": "paper-simulation",
+        "tolerances": dataclasses.asdict(problem.tolerances),
+        "scenario_mix": dataclasses.asdict(problem.mix),
+        "train_trajectories": [describe_trajectory(t) for t in problem.trajectories["train"]],
+        "objective": dataclasses.asdict(weights),
+        "optimizer": dataclasses.asdict(config),
+        "start": {"name": "paper_emc", "ratios": problem.paper_ratios.tolist()},
+        "result": {
+            "stopped": result.stopped,
+            "best_step": result.best_step,
+            "initial_train_loss": result.initial_loss,
+            "final_train_loss": result.final_loss,
+            "initial_validation_loss": result.initial_validation,
+            "best_validation_loss": result.best_validation,
+            "rejected_steps": [{"step": r.step, "reason": r.reason} for r in result.rejected],
+            "held_out": held_out_json(table)["held_out"],
+        },
+    }
+    path = save_gains(
+        out,
+        tuned,
+        problem.constants,
+        name=tuned_name,
+        parametrisation=parametrisation.describe(result.params),
+        configuration=configuration,
+    )
+    curve = write_loss_curve(
+        result,
+        out.parent / "loss_curve.png",
+        f"train.tune ({'quick' if args.quick else 'default'}): {train.size} training members, "
+        f"{validation.size} validation",
+    )
+    text = markdown_table(table, tuned=tuned_name)
+    elapsed = time.perf_counter() - start
+    header = (
+        f"# Held-out comparison ({test.size} members: {len(problem.trajectories['test'])} "
+        f"unseen scenarios × {profile.test_plants} unseen plant draws, test seed "
+        f"{args.seed + TEST_SEED_OFFSET}; ideal modal velocity, float64)\n"
+    )
+    (out.parent / "table.md").write_text(header + "\n" + text + "\n")
+    print(header)
+    print(text)
+    if rejected:
+        print("\nrejected steps:\n" + "\n".join(rejected))
+    if args.json:
+        json_path = Path(args.json)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(held_out_json(table), indent=1, allow_nan=False) + "\n")
+    print(
+        f"\ngains → {path}; loss curve → {curve}; table → {out.parent / 'table.md'}; "
+        f"runtime {elapsed:.1f} s (optimisation {tune_s:.1f} s), flexjax {flexjax.__version__}"
+    )
+    return 0
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+def _bench_problem(horizon_s: float, batch: int, seed: int = 0):
+    """The benchmark's robust batch: one paper-circle drive (shared, nominal forcing),
+    `batch` plant draws and initial disturbances; EMC with the paper's ratios (22)."""
+    import flexjax as fj
+    from flexjax.control.emc import emc_gains
+    from flexjax.control.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
+    from flexjax.plant import PlantState
+    from flexjax.tuning import RobustBatch, draw_plants
+
+    params = fj.PlantParams()
+    constants = fj.model_constants(params)
+    n_rev = max(5, math.ceil(5 * horizon_s))
+    scenario = fj.make_scenario(
+        fj.PaperCircle(n_rev=n_rev, rest=0.0), params.geometry, params.dt, params.substeps
+    )
+    drive = fj.rigid_drive(scenario, constants)
+    n_steps = int(round(horizon_s / params.dt))
+    drive = jax.tree.map(lambda x: x[:n_steps], drive)
+    plants = draw_plants(constants, jax.random.key(seed), batch)
+    rng = np.random.default_rng(seed)
+    q_dot = jnp.asarray(rng.normal(scale=1e-3, size=(batch, *constants.omega.shape)))
+    state = PlantState(q=jnp.zeros_like(q_dot), q_dot=q_dot)
+    gains = emc_gains(constants, jnp.asarray(PAPER_RATIOS), weighting=SIMULATION_WEIGHTING)
+    robust = RobustBatch(constants=plants, drive=drive, initial_state=state, shared_drive=True)
+    return robust, gains
+
+
+def _best_time(fn, *args, repeats: int = 3) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def _grad_over_forward(horizon_s: float, batch: int, checkpoint_every, repeats: int) -> dict:
+    from flexjax.tuning import EMCTuning, make_loss
+
+    robust, gains = _bench_problem(horizon_s, batch)
+    parametrisation = EMCTuning()
+    params = parametrisation.init(gains)
+    loss = make_loss(parametrisation, gains, checkpoint_every=checkpoint_every)
+    forward = jax.jit(loss)
+    both = jax.jit(jax.value_and_grad(loss))
+    compiled = both.lower(params, robust).compile()
+    forward(params, robust).block_until_ready()
+    jax.block_until_ready(compiled(params, robust))
+    t_forward = _best_time(forward, params, robust, repeats=repeats)
+    t_both = _best_time(compiled, params, robust, repeats=repeats)
+    memory = compiled.memory_analysis()
+    mb = None
+    if memory is not None:
+        total = (
+            memory.argument_size_in_bytes
+            + memory.output_size_in_bytes
+            + memory.temp_size_in_bytes
+            - memory.alias_size_in_bytes
+        )
+        mb = total / 2**20
+    return {"ratio": t_both / t_forward, "forward_s": t_forward, "both_s": t_both, "mem_mb": mb}
+
+
+def bench_keys(quick: bool = False) -> dict:
+    """The benchmark's tuning keys (float64 when x64 is enabled, else float32):
+
+    - `tune_grad_over_forward`: value-and-grad of the batched closed-loop loss
+      (`flexjax.tuning.batch_loss`, EMC parametrisation) over its forward time, 1 s
+      horizon, batch 256 (64 with `quick`);
+    - `tune_grad_over_forward_10s`, `tune_peak_mem_mb`: the same at a 10 s horizon (2 s
+      with `quick`), and the memory of that compiled value-and-grad, by the method
+      named in `tune_peak_mem_method` (XLA's memory analysis); without `quick` also
+      `tune_peak_rss_mb`, the peak RSS of a fresh subprocess running it once.
+
+    The batch: 256 plant draws (±5 % ω, ±20 % ζ, ±10 % λ_s, λ_a) with random initial
+    modal velocities, on one shared paper-circle drive; `checkpoint_every` = 50, the
+    tuner's default. Best of 3 (1 with `quick`), both timings in this process.
+    """
+    batch = 64 if quick else 256
+    repeats = 1 if quick else 3
+    long_s = 2.0 if quick else 10.0
+    checkpoint = PROFILES["default"].checkpoint_every
+    short = _grad_over_forward(1.0, batch, checkpoint, repeats)
+    long = _grad_over_forward(long_s, batch, checkpoint, repeats)
+    rss = None if quick else _peak_rss_subprocess(long_s, batch, checkpoint)
+    return {
+        "tune_grad_over_forward": short["ratio"],
+        "tune_forward_s": short["forward_s"],
+        "tune_value_and_grad_s": short["both_s"],
+        "tune_grad_over_forward_10s": long["ratio"],
+        "tune_forward_10s_s": long["forward_s"],
+        "tune_value_and_grad_10s_s": long["both_s"],
+        "tune_peak_mem_mb": long["mem_mb"],
+        "tune_peak_mem_method": (
+            "XLA memory analysis of the compiled value-and-grad "
+            "(jax.jit(f).lower(...).compile().memory_analysis(): arguments + outputs + "
+            "temporaries − aliased)"
+        ),
+        "tune_peak_rss_mb": rss,
+        "tune_peak_rss_method": (
+            None
+            if rss is None
+            else "peak RSS of a fresh Python subprocess that builds the batch and runs one "
+            "value-and-grad (includes the interpreter and JAX runtime)"
+        ),
+        "tune_batch_size": batch,
+        "tune_long_horizon_s": long_s,
+        "tune_checkpoint_every": checkpoint,
+        "tune_dtype": str(jnp.result_type(float)),
+    }
+
+
+def _peak_rss_subprocess(horizon_s: float, batch: int, checkpoint_every) -> float:
+    """Peak resident memory (MB) of a fresh Python that runs one value-and-grad."""
+    x64 = bool(jax.config.jax_enable_x64)
+    code = (
+        f"import jax, resource; jax.config.update('jax_enable_x64', {x64})\n"
+        "from train.tune import _bench_problem\n"
+        "from flexjax.tuning import EMCTuning, make_loss\n"
+        f"robust, gains = _bench_problem({horizon_s!r}, {batch!r})\n"
+        "p = EMCTuning(); x = p.init(gains)\n"
+        f"f = jax.jit(jax.value_and_grad(make_loss(p, gains, checkpoint_every={checkpoint_every!r})))\n"
+        "jax.block_until_ready(f(x, robust))\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
+    )
+    root = str(Path(__file__).resolve().parent.parent)
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=False, env=env
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"memory subprocess failed ({out.returncode}): {out.stderr[-2000:]}")
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
