@@ -14,6 +14,7 @@ subprocess, because XLA's device count is fixed when JAX starts.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
@@ -26,6 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 
 HORIZON_S = 1.0
+# Optional providers of more keys, found by name at run time so that the library never
+# imports its dependants: each module has bench_keys(quick) -> dict. A provider whose
+# extra is missing is reported under "skipped".
+PROVIDERS = ("train.tune", "envs.bench")
 DEFAULT_BATCHES = (256, 512, 1024, 2048)
 SHARDED_BATCHES = (256, 1024, 2048, 4096)
 SPEEDUP_BATCHES = (256, 1024)
@@ -276,6 +281,14 @@ def run(quick: bool = False) -> dict:
     report[f"grad_over_forward_batch{batch_grad['grad_batch_size']}"] = batch_grad[
         "grad_over_forward"
     ]
+    for module_name in PROVIDERS:
+        _log(f"{module_name}.bench_keys ...")
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as error:
+            report["skipped"][module_name] = f"not importable ({error}); pip install 'flexjax[all]'"
+            continue
+        report.update(module.bench_keys(quick=quick))
     return report
 
 
