@@ -1,0 +1,906 @@
+"""The functional core of the FlexPPM environments: pure `reset` and `step` on pytrees.
+
+In the style of gymnax: the configuration lives in `EnvParams`, everything that changes
+during an episode in `EnvState`, and
+
+    obs, state = reset(key, params)
+    obs, state, reward, terminated, truncated, info = step(key, state, action, params)
+
+are pure JAX (usable under `jit`, `vmap` and `grad`). The Gymnasium classes wrap them:
+`envs.flex_ppm` runs `step` (as `integrate` then its finish, two phases of one compiled
+call) on packed arrays, `envs.vector` runs `step_batch`, the same step for N
+environments with the batch axis last.
+
+The plant is flexjax's (MODEL.md §4–5): `step_coefficients`, `plant_step`,
+`sensor_voltages`, `actuator_force`, and the rigid-motion forcing of
+`flexjax.drive.rigid_drive`, evaluated here one env step at a time from a precomputed
+`ScenarioPool` (so a randomised plant needs no per-episode drive array). The reward is
+−`flexjax.objective.sample_cost` summed over the plant steps of the env step: an
+episode's return is minus the tuning loss of the same voltages (MODEL.md §7 metrics and
+the tuning objective agree by construction).
+
+One env step = one control period T (default 1 ms = 10 plant steps of 0.1 ms): the action
+is held (zero-order hold) over its plant steps; the observation is the measurement at
+the end of the period.
+
+Dtypes: observations and actions are float32; the plant runs in JAX's default float type
+(float64 where the user has enabled x64, else float32). Nothing here changes JAX's
+configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from flexjax._pytree import pytree_dataclass, static_field
+from flexjax.constants import ModelConstants, model_constants
+from flexjax.control.base import Measurement
+from flexjax.drive import QUADRATURE_POINTS, make_scenario, rigid_drive
+from flexjax.geometry import HOME_POSE
+from flexjax.metrics import DIVERGENCE_DEFLECTION_M
+from flexjax.objective import ObjectiveWeights, sample_cost
+from flexjax.params import ModalParams, PlantParams
+from flexjax.plant import (
+    PlantState,
+    StepCoefficients,
+    actuator_force,
+    impulse_response,
+    modal_energy,
+    patch_deflection,
+    plant_step,
+    sensor_voltages,
+    step_coefficients,
+)
+from flexjax.rollout import Sample
+from flexjax.trajectories import PaperCircle, PointToPoint, RandomSmooth
+
+__all__ = [
+    "ACCEL_SCALE",
+    "DIVERGENCE_CODES",
+    "OBS_BOUND",
+    "RANDOMIZABLE",
+    "SCENARIOS",
+    "SENSOR_SCALE_V",
+    "EnvConfig",
+    "EnvParams",
+    "EnvState",
+    "EpisodePlant",
+    "ScenarioPool",
+    "INFO_KEYS",
+    "episode_plant",
+    "integrate",
+    "observation",
+    "observation_bounds",
+    "observation_layout",
+    "randomize_constants",
+    "reset",
+    "select_links",
+    "step",
+    "step_batch",
+    "step_rows",
+]
+
+SENSOR_SCALE_V = 10.0  # observation = V_s / 10 V (uncontrolled paper circle: peak ≈ 1.6)
+ACCEL_SCALE = 10.0  # observation = ρ̈ / 10 m/s² (paper circle ≈ 1.2, random smooth ≲ 3)
+OBS_BOUND = 100.0  # sensor and acceleration channels are clipped to ±100 (an ADC's range)
+SCENARIOS = ("paper-circle", "point-to-point", "random-smooth")
+RANDOMIZABLE = ("frequency", "damping", "sensor_gain", "actuator_gain")
+DIVERGENCE_CODES = {0: "", 1: "non-finite state", 2: "patch deflection above 5 mm"}
+N_NODES = QUADRATURE_POINTS  # Gauss–Legendre nodes of the rigid forcing per plant step
+# info of every step, in this order (see `step`).
+INFO_KEYS = (
+    "t",
+    "since_stop",
+    "cost",
+    "vib_energy",
+    "w_patch_max",
+    "divergence",
+    "action_nonfinite",
+    "w_probe",
+    "v_act",
+)
+
+
+# ---------------------------------------------------------------------------------------
+# pytrees
+
+
+@pytree_dataclass
+class ScenarioPool:
+    """P precomputed scenarios of one timing, as one packed row per env step.
+
+    Row n of scenario p holds what the env step from sample n to n + 1 reads (one
+    contiguous slice): for its k plant steps, the rigid forcing, β̇² at mid-step and the
+    time since the stop; then the commanded slider accelerations ρ̈ (3,) and the time
+    since the stop at sample n + 1 (for the observation). `first` holds the latter two
+    for sample 0. The rigid forcing is, when `drive_ready`, flexjax's
+    `rigid_drive(scenario, constants)` increments dq, dv (k, L, r) of the nominal plant;
+    otherwise (randomised plants) the constants-free ingredients ρ̈ sin(α − β) and β̈ at
+    the K quadrature nodes (k, K, L), from which each step integrates its own plant's
+    forcing.
+    """
+
+    rows: Array  # (P, N_c, W)
+    first: Array  # (P, 4) ρ̈ and time since the stop at sample 0
+    substeps: int = static_field()  # k
+    n_links: int = static_field()  # L
+    n_modes: int = static_field()  # r
+    drive_ready: bool = static_field()
+
+    @property
+    def n_scenarios(self) -> int:
+        return self.rows.shape[0]
+
+    def layout(self) -> dict[str, tuple[int, ...]]:
+        k, nl = self.substeps, self.n_links
+        if self.drive_ready:
+            drive = {"dq": (k, nl, self.n_modes), "dv": (k, nl, self.n_modes)}
+        else:
+            drive = {"slider": (k, N_NODES, nl), "beta_dd": (k, N_NODES, nl)}
+        return {
+            **drive,
+            "beta_d_sq": (k, nl),
+            "since_stop": (k,),
+            "next_rho_dd": (3,),
+            "next_since_stop": (1,),
+        }
+
+    def fields(self, row: Array) -> dict[str, Array]:
+        """Unpack one row (W,) into named arrays."""
+        out, start = {}, 0
+        for name, shape in self.layout().items():
+            size = math.prod(shape)
+            out[name] = row[start : start + size].reshape(shape)
+            start += size
+        return out
+
+
+@pytree_dataclass
+class EpisodePlant:
+    """What differs between the episodes' plants (see `randomize_constants`); the rest of
+    the model constants is `EnvParams.constants`, shared."""
+
+    omega: Array  # (L, r) natural frequencies, rad/s
+    zeta: Array  # (L, r) damping ratios
+    sensor_constant: Array  # (L,) λ_s, V/rad
+    actuator_constant: Array  # (L,) λ_a, N·m/V
+    coefficients: StepCoefficients  # (L, r) exact transition over one plant step
+    drive_q: Array  # (K, L, r) quadrature weights h w_k φ_q(h − s_k) of the rigid forcing
+    drive_v: Array  # (K, L, r)
+
+    def constants(self, shared: ModelConstants) -> ModelConstants:
+        """The episode's ModelConstants."""
+        return shared.replace(
+            omega=self.omega,
+            zeta=self.zeta,
+            sensor_constant=self.sensor_constant,
+            actuator_constant=self.actuator_constant,
+        )
+
+
+@pytree_dataclass
+class EnvParams:
+    """Configuration of an environment (fixed over its life)."""
+
+    constants: ModelConstants  # nominal plant of the env's links (L, ...)
+    pool: ScenarioPool
+    action_scale: Array  # () volts per unit action
+    noise_sigma: Array  # () sensor noise σ, V
+    spread: Array  # (4,) relative half-widths of the uniform factors of RANDOMIZABLE
+    weights: ObjectiveWeights = static_field(default=ObjectiveWeights())
+    n_steps: int = static_field(default=1)  # env steps per episode (N_c)
+    max_steps: int = static_field(default=1)  # truncation step (≤ n_steps)
+    history: int = static_field(default=3)  # sensor samples in the observation
+    rest_s: float = static_field(default=0.0)  # time from the stop to the end of the run, s
+    noisy: bool = static_field(default=False)
+    randomized: bool = static_field(default=False)
+
+    @property
+    def n_links(self) -> int:
+        return self.constants.omega.shape[0]
+
+    @property
+    def n_patches(self) -> int:
+        return self.constants.n_patches
+
+    @property
+    def n_actions(self) -> int:
+        return self.n_links * self.n_patches
+
+    @property
+    def n_obs(self) -> int:
+        return self.history * self.n_actions + 2 + 3
+
+    @property
+    def period(self) -> float:
+        """Control period T = k × dt (s)."""
+        return self.constants.dt * self.constants.substeps
+
+
+@pytree_dataclass
+class EnvState:
+    """Everything that changes during an episode."""
+
+    plant_state: PlantState  # (L, r) modal coordinates at the current sample
+    sensors: Array  # (H, L, m) measured sensor voltages, newest first, V
+    step: Array  # () int32 env steps taken
+    scenario: Array  # () int32 index in the pool
+    plant: EpisodePlant
+    key: Array  # (2,) uint32 the episode's key
+
+
+# ---------------------------------------------------------------------------------------
+# plant helpers
+
+
+def select_links(constants: ModelConstants, links: Sequence[int]) -> ModelConstants:
+    """The constants of `links` only (per-link arrays keep a leading axis of len(links)).
+
+    The links are decoupled under KED (MODEL.md §4), so simulating a subset is exact.
+    """
+    index = np.asarray(tuple(links), dtype=int)
+    changes = {}
+    for f in dataclasses.fields(constants):
+        if f.metadata.get("static", False) or f.name == "v_saturation":
+            continue
+        value = getattr(constants, f.name)
+        if jnp.ndim(value) >= 1 and jnp.shape(value)[0] == 3:
+            changes[f.name] = jnp.asarray(value)[index]
+    return dataclasses.replace(constants, **changes)
+
+
+def _quadrature(dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Legendre nodes and weights on [0, 1], as `flexjax.drive` uses them."""
+    x, w = np.polynomial.legendre.leggauss(N_NODES)
+    return ((x + 1) / 2).astype(dtype), (w / 2).astype(dtype)
+
+
+def episode_plant(constants: ModelConstants) -> EpisodePlant:
+    """Step coefficients and rigid-forcing weights of `constants` (pure JAX)."""
+    dtype = constants.omega.dtype
+    x01, w01 = _quadrature(dtype)
+    dt = constants.dt
+    lag = dt * (1 - jnp.asarray(x01, dtype))
+    response_q, response_v = impulse_response(constants.omega, constants.zeta, lag[:, None, None])
+    weight = dt * jnp.asarray(w01, dtype)[:, None, None]
+    return EpisodePlant(
+        omega=constants.omega,
+        zeta=constants.zeta,
+        sensor_constant=constants.sensor_constant,
+        actuator_constant=constants.actuator_constant,
+        coefficients=step_coefficients(constants),
+        drive_q=weight * response_q,
+        drive_v=weight * response_v,
+    )
+
+
+def randomize_constants(constants: ModelConstants, key: Array, spread: Array) -> ModelConstants:
+    """A plant drawn around `constants`: uniform factors 1 + U(−s, s) on the natural
+    frequencies (one per link, all modes together: a stiffer or lighter link), the
+    damping ratios (per link and mode), and the sensor and actuator constants λ_s, λ_a
+    (per link), with s = `spread` (4,) in the order of `RANDOMIZABLE`."""
+    n_links, r = constants.omega.shape
+    dtype = constants.omega.dtype
+    keys = jax.random.split(key, 4)
+    spread = jnp.asarray(spread, dtype)
+
+    def factor(k: Array, s: Array, shape: tuple[int, ...]) -> Array:
+        return 1 + s * jax.random.uniform(k, shape, dtype, minval=-1.0, maxval=1.0)
+
+    return constants.replace(
+        omega=constants.omega * factor(keys[0], spread[0], (n_links, 1)),
+        zeta=constants.zeta * factor(keys[1], spread[1], (n_links, r)),
+        sensor_constant=constants.sensor_constant * factor(keys[2], spread[2], (n_links,)),
+        actuator_constant=constants.actuator_constant * factor(keys[3], spread[3], (n_links,)),
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# observation
+
+
+def observation_layout(params: EnvParams) -> dict[str, slice]:
+    """Where each part of the observation vector lies.
+
+    - "sensors": (H, L, m) sensor voltages V_s / `SENSOR_SCALE_V`, newest first
+      (sample n, n − 1, …; samples before t = 0 read 0), clipped to ±`OBS_BOUND`;
+    - "phase": (2,) progress n / N_c in [0, 1], and 1 while the platform moves, 0 at rest;
+    - "accel": (3,) commanded slider accelerations ρ̈ / `ACCEL_SCALE` at sample n
+      (all three sliders), clipped to ±`OBS_BOUND`.
+    """
+    n_sensor = params.history * params.n_actions
+    return {
+        "sensors": slice(0, n_sensor),
+        "phase": slice(n_sensor, n_sensor + 2),
+        "accel": slice(n_sensor + 2, n_sensor + 5),
+    }
+
+
+def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
+    """Low and high bounds (float32) of the observation."""
+    layout = observation_layout(params)
+    low = np.full(params.n_obs, -OBS_BOUND, np.float32)
+    high = np.full(params.n_obs, OBS_BOUND, np.float32)
+    low[layout["phase"]], high[layout["phase"]] = 0.0, 1.0
+    return low, high
+
+
+def _bounded(x: Array) -> Array:
+    x = jnp.nan_to_num(x, nan=0.0, posinf=OBS_BOUND, neginf=-OBS_BOUND)
+    return jnp.clip(x, -OBS_BOUND, OBS_BOUND)
+
+
+def observation(
+    params: EnvParams, sensors: Array, step_index: Array, since_stop: Array, rho_dd: Array
+) -> Array:
+    """The float32 observation (n_obs,) of `observation_layout`."""
+    dtype = sensors.dtype
+    progress = step_index.astype(dtype) / params.n_steps
+    moving = (since_stop < 0).astype(dtype)
+    parts = [
+        _bounded(sensors.reshape(-1) / SENSOR_SCALE_V),
+        jnp.stack([jnp.clip(progress, 0.0, 1.0), moving]),
+        _bounded(rho_dd / ACCEL_SCALE),
+    ]
+    return jnp.concatenate(parts).astype(jnp.float32)
+
+
+def _measure(params: EnvParams, constants: ModelConstants, q: Array, key: Array) -> Array:
+    v = sensor_voltages(constants, q)
+    if params.noisy:
+        v = v + params.noise_sigma * jax.random.normal(key, v.shape, v.dtype)
+    return v
+
+
+# ---------------------------------------------------------------------------------------
+# reset and step
+
+
+def _row(params: EnvParams, scenario: Array, index: Array) -> Array:
+    """Row `index` of scenario `scenario`, (W,)."""
+    rows = params.pool.rows
+    start = (scenario, index, jnp.zeros((), index.dtype))
+    return jax.lax.dynamic_slice(rows, start, (1, 1, rows.shape[-1]))[0, 0]
+
+
+def reset(
+    key: Array, params: EnvParams, scenario: Array | int | None = None
+) -> tuple[Array, EnvState]:
+    """Start an episode: pick a scenario of the pool (uniformly, or `scenario` where it is
+    given and ≥ 0), draw the plant (when randomised), start at rest. Returns the
+    observation of sample 0 and the state."""
+    k_scenario, k_plant, k_episode, k_noise = jax.random.split(key, 4)
+    drawn = jax.random.randint(k_scenario, (), 0, params.pool.n_scenarios, dtype=jnp.int32)
+    if scenario is not None:
+        chosen = jnp.asarray(scenario, jnp.int32)
+        drawn = jnp.where(chosen >= 0, jnp.minimum(chosen, params.pool.n_scenarios - 1), drawn)
+    scenario = drawn
+    constants = params.constants
+    if params.randomized:
+        constants = randomize_constants(constants, k_plant, params.spread)
+    plant = episode_plant(constants)
+    plant_state = PlantState.zeros(constants)
+    v0 = _measure(params, constants, plant_state.q, k_noise)
+    sensors = jnp.zeros((params.history, *v0.shape), v0.dtype).at[0].set(v0)
+    step0 = jnp.zeros((), jnp.int32)
+    first = params.pool.first[scenario]
+    obs = observation(params, sensors, step0, first[3], first[:3])
+    state = EnvState(
+        plant_state=plant_state,
+        sensors=sensors,
+        step=step0,
+        scenario=scenario,
+        plant=plant,
+        key=k_episode,
+    )
+    return obs, state
+
+
+@pytree_dataclass
+class _Held:
+    """What an env step holds over its plant steps (from `_prepare`)."""
+
+    v_cmd: Array  # (L, m) commanded voltages
+    v_act: Array  # (L, m) after saturation
+    force_per_mass: Array  # (L, r) actuator force / m_j
+    dq: Array  # (k, L, r) rigid-forcing increments of each plant step
+    dv: Array  # (k, L, r)
+    beta_d_sq: Array  # (k, L)
+    action_nonfinite: Array  # ()
+
+
+def _prepare(state: EnvState, action: Array, params: EnvParams, rows: Array) -> _Held:
+    """Voltages and forcing of one env step (before its plant steps)."""
+    c = state.plant.constants(params.constants)
+    n_links, m = c.sensor_matrix.shape[:2]
+    action = jnp.asarray(action).astype(c.omega.dtype)
+    v_cmd = (jnp.clip(action, -1.0, 1.0) * params.action_scale).reshape(n_links, m)
+    v_act = jnp.clip(v_cmd, -c.v_saturation, c.v_saturation)
+    row = params.pool.fields(rows)
+    if params.pool.drive_ready:
+        dq, dv = row["dq"], row["dv"]
+    else:
+        # Generalised rigid-motion force per unit modal mass at each node (k, K, L, r),
+        # and its effect over each plant step: flexjax.drive.rigid_drive's quadrature,
+        # with the sum over the K nodes written out (elementwise: one fused kernel).
+        force = -(row["slider"][..., None] * c.g0 + row["beta_dd"][..., None] * c.g1) / c.modal_mass
+        dq = sum(force[:, i] * state.plant.drive_q[i] for i in range(N_NODES))
+        dv = sum(force[:, i] * state.plant.drive_v[i] for i in range(N_NODES))
+    return _Held(
+        v_cmd=v_cmd,
+        v_act=v_act,
+        force_per_mass=actuator_force(c, v_act) / c.modal_mass,
+        dq=dq,
+        dv=dv,
+        beta_d_sq=row["beta_d_sq"],
+        action_nonfinite=~jnp.all(jnp.isfinite(action)),
+    )
+
+
+def _plant_step(
+    coefficients: StepCoefficients, dt: float, s: PlantState, f: Array, x: tuple
+) -> PlantState:
+    dq, dv, beta_d_sq = x
+    return plant_step(coefficients, s, f, dq, dv, beta_d_sq, dt)
+
+
+def _plant_cost(
+    params: EnvParams, c: ModelConstants, held: _Held, s: PlantState, since: Array, t: Array
+) -> tuple[Array, Array]:
+    """The objective's cost of one plant step from state `s` (a sample of period dt), and
+    its ∫ Σ (ω² q² + q̇²) dt."""
+    measurement = Measurement(
+        t=t,
+        v_sensor=sensor_voltages(c, s.q),
+        v_sensor_rate=sensor_voltages(c, s.q_dot),
+        q=s.q,
+        q_dot=s.q_dot,
+    )
+    sample = Sample(s, measurement, held.v_cmd, held.v_act, None, since)
+    cost = sample_cost(params.weights, c.replace(substeps=1), sample)
+    return cost, c.dt * jnp.sum(modal_energy(c, s))
+
+
+def _finish(
+    key: Array,
+    state: EnvState,
+    params: EnvParams,
+    rows: Array,
+    v_act: Array,
+    action_nonfinite: Array,
+    final: PlantState,
+    total_cost: Array,
+    vib_energy: Array,
+) -> tuple[Array, EnvState, Array, Array, Array, dict[str, Array]]:
+    """Divergence, measurement and observation of one env step, from the voltages it
+    applied (L, m), the state at its end (L, r) and its cost and vibration energy."""
+    plant = state.plant
+    c = plant.constants(params.constants)
+    dtype = c.omega.dtype
+    row = params.pool.fields(rows)
+    period = params.period
+
+    # Divergence (MODEL.md §7) at the new sample, on the env's control grid.
+    w_new = patch_deflection(c, final.q)  # (L, m)
+    finite = jnp.all(jnp.isfinite(final.q)) & jnp.all(jnp.isfinite(final.q_dot))
+    w_max = jnp.max(jnp.abs(jnp.where(jnp.isfinite(w_new), w_new, jnp.inf)))
+    too_far = w_max > DIVERGENCE_DEFLECTION_M
+    divergence = jnp.where(~finite, 1, jnp.where(too_far, 2, 0)).astype(jnp.int32)
+    terminated = divergence > 0
+
+    next_step = state.step + 1
+    v_new = _measure(params, c, final.q, key)
+    sensors = jnp.concatenate([v_new[None], state.sensors[:-1]])
+    next_since = row["next_since_stop"][0]
+    obs = observation(params, sensors, next_step, next_since, row["next_rho_dd"])
+    truncated = (next_step >= params.max_steps) & ~terminated
+
+    w = params.weights
+    phase_max = max(w.motion, w.residual * (1 + w.settling * params.rest_s / w.settling_time_s))
+    cap = phase_max * (DIVERGENCE_DEFLECTION_M / w.deflection_ref_m) ** 2 * period
+    reward = -jnp.where(jnp.isfinite(total_cost), total_cost, cap)
+
+    info = {
+        "t": next_step.astype(dtype) * period,
+        "since_stop": next_since,
+        "cost": total_cost,
+        "vib_energy": vib_energy,
+        "w_patch_max": w_max,
+        "divergence": divergence,
+        "action_nonfinite": action_nonfinite,
+        "w_probe": jnp.sum(c.probe_shapes * final.q, axis=-1),
+        "v_act": v_act.reshape(-1),
+    }
+    new_state = EnvState(
+        plant_state=final,
+        sensors=sensors,
+        step=next_step,
+        scenario=state.scenario,
+        plant=plant,
+        key=state.key,
+    )
+    return obs, new_state, reward, terminated, truncated, info
+
+
+def step(
+    key: Array, state: EnvState, action: Array, params: EnvParams
+) -> tuple[Array, EnvState, Array, Array, Array, dict[str, Array]]:
+    """One env step: hold the voltages `action` (n_act,) × action_scale over the k plant
+    steps of the control period, then measure.
+
+    `action` is clipped to [−1, 1] (the Gymnasium classes raise on non-finite entries; here
+    they propagate into the state, which then terminates, and `info["action_nonfinite"]`
+    is set). `key` draws the sensor noise of the new sample.
+
+    Returns (obs, state, reward, terminated, truncated, info), with
+    reward = −Σ sample_cost over the k plant steps (each on the plant grid, period dt;
+    a non-finite cost, possible only on a diverging step, reads as the cost of every
+    patch at the 5 mm divergence deflection over the step), terminated on divergence
+    (MODEL.md §7 on the env's control grid: a non-finite state, or a patch deflection
+    above 5 mm, at the new sample), truncated at the end of the scenario (or at
+    `params.max_steps`). `info` holds,
+    for the new sample (INFO_KEYS): t (s), since_stop (s, < 0 while moving), cost
+    (= −reward before the non-finite guard), vib_energy (∫ Σ (ω² q² + q̇²) dt over the
+    step), w_patch_max (max |w| at the patch centres, m), divergence (0 none,
+    1 non-finite, 2 deflection; see DIVERGENCE_CODES), action_nonfinite, w_probe (L,)
+    deflection at 3L/4 (m), v_act (n_act,) the voltages applied over the step (V).
+    """
+    return step_rows(key, state, action, params, _row(params, state.scenario, state.step))
+
+
+def step_rows(
+    key: Array, state: EnvState, action: Array, params: EnvParams, rows: Array
+) -> tuple[Array, EnvState, Array, Array, Array, dict[str, Array]]:
+    """`step` with the pool row of the step given, (W,)."""
+    held, final, cost, energy = integrate(state, action, params, rows)
+    return _finish(key, state, params, rows, held.v_act, held.action_nonfinite, final, cost, energy)
+
+
+def integrate(
+    state: EnvState, action: Array, params: EnvParams, rows: Array
+) -> tuple[_Held, PlantState, Array, Array]:
+    """The plant steps of one env step: (what it holds, final state, Σ cost, ∫ energy),
+    the cost accumulated inside the loop over the plant steps."""
+    held = _prepare(state, action, params, rows)
+    c = state.plant.constants(params.constants)
+    coefficients, dt = state.plant.coefficients, c.dt
+    row = params.pool.fields(rows)
+    t0 = state.step.astype(c.omega.dtype) * params.period
+
+    shape = state.plant_state.q.shape
+    n = math.prod(shape)
+
+    # The loop carries one flat vector [q, q̇, Σ cost, ∫ energy], so that XLA can emit
+    # the whole body as a single fused kernel.
+    def one(carry: Array, x: tuple) -> tuple[Array, None]:
+        s = PlantState(q=carry[:n].reshape(shape), q_dot=carry[n : 2 * n].reshape(shape))
+        dq, dv, beta_d_sq, since, j = x
+        cost_j, energy_j = _plant_cost(params, c, held, s, since, t0 + j * dt)
+        new = _plant_step(coefficients, dt, s, held.force_per_mass, (dq, dv, beta_d_sq))
+        sums = carry[2 * n :] + jnp.stack([cost_j, energy_j])
+        return jnp.concatenate([new.q.ravel(), new.q_dot.ravel(), sums]), None
+
+    dtype = c.omega.dtype
+    start = state.plant_state
+    carry = jnp.concatenate([start.q.ravel(), start.q_dot.ravel(), jnp.zeros(2, dtype)])
+    index = jnp.arange(c.substeps, dtype=dtype)
+    xs = (held.dq, held.dv, held.beta_d_sq, row["since_stop"], index)
+    carry, _ = jax.lax.scan(one, carry, xs)
+    final = PlantState(q=carry[:n].reshape(shape), q_dot=carry[n : 2 * n].reshape(shape))
+    return held, final, carry[2 * n], carry[2 * n + 1]
+
+
+def step_batch(
+    keys: Array, states: EnvState, actions: Array, params: EnvParams, rows: Array
+) -> tuple[Array, EnvState, Array, Array, Array, dict[str, Array]]:
+    """`step_rows` of N environments, batch axis last: keys (2, N), states with leaves
+    (..., N), actions (n_act, N), rows (W, N), or (W,) when every environment is at the
+    same row of the same scenario; outputs batch-last too.
+
+    The plant steps run as one loop over all environments, so every elementwise
+    operation runs over N contiguous values (flexjax.rollout's layout); the costs of
+    the k plant steps are evaluated after the loop, on the stacked states.
+    """
+    last = -1
+    shared = rows.ndim == 1  # every environment at the same row (lockstep)
+    row_axis = None if shared else last
+    held = jax.vmap(_prepare, in_axes=(last, last, None, row_axis), out_axes=last)(
+        states, actions, params, rows
+    )
+    coefficients, dt = states.plant.coefficients, params.constants.dt
+
+    # plant_step is elementwise but for β̇²[:, None]: on batch-last arrays, (L, r, N) and
+    # β̇² (L, N), it broadcasts as it should, so it runs unvmapped (vmap would move the
+    # batch axis first and transpose around every operation).
+    def one(s: PlantState, x: tuple) -> tuple[PlantState, PlantState]:
+        n = _plant_step(coefficients, dt, s, held.force_per_mass, x)
+        return n, n
+
+    xs = (held.dq, held.dv, held.beta_d_sq)  # (k, ..., N): the loop runs over axis 0
+    # The states are read from the loop's stacked output only (not from its carry), so
+    # that XLA keeps the carry batch-minor whatever layout the consumers prefer.
+    _, later = jax.lax.scan(one, states.plant_state, xs)  # (k, L, r, N)
+    starts, final = _starts_and_final(states.plant_state, later)
+
+    # ∫ Σ (ω² q² + q̇²) dt over the plant steps, on the batch-last arrays (ω (L, r, N)
+    # broadcasts against the states (k, L, r, N)): a reduction over the major axes.
+    c_all = states.plant.constants(params.constants)
+    energies = dt * jnp.sum(modal_energy(c_all, starts), axis=(0, 1, 2))
+
+    def finish(key, state, rows, held, starts, final, energy):
+        c = state.plant.constants(params.constants)
+        row = params.pool.fields(rows)
+        t0 = state.step.astype(c.omega.dtype) * params.period
+        index = jnp.arange(c.substeps, dtype=c.omega.dtype)
+        costs, _ = jax.vmap(
+            lambda s, since, j: _plant_cost(params, c, held, s, since, t0 + j * c.dt)
+        )(starts, row["since_stop"], index)
+        return _finish(
+            key,
+            state,
+            params,
+            rows,
+            held.v_act,
+            held.action_nonfinite,
+            final,
+            jnp.sum(costs),
+            energy,
+        )
+
+    in_axes = (last, last, row_axis, last, last, last, last)
+    return jax.vmap(finish, in_axes=in_axes, out_axes=last)(
+        keys, states, rows, held, starts, final, energies
+    )
+
+
+def _starts_and_final(start: PlantState, later: PlantState) -> tuple[PlantState, PlantState]:
+    """States at the starts of the k plant steps, and at the end, from the states after
+    each step (k, ...)."""
+    starts = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b[:-1]]), start, later)
+    return starts, jax.tree.map(lambda b: b[-1], later)
+
+
+# ---------------------------------------------------------------------------------------
+# configuration
+
+
+def _as_weights(value: ObjectiveWeights | Mapping[str, Any] | None) -> ObjectiveWeights:
+    if value is None:
+        return ObjectiveWeights()
+    if isinstance(value, ObjectiveWeights):
+        return value
+    if isinstance(value, Mapping):
+        return ObjectiveWeights(**value)
+    raise ValueError(f"reward_weights must be an ObjectiveWeights or a dict, got {value!r}")
+
+
+def _finite(name: str, value: Any, low: float, high: float, closed_low: bool = True) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if ok:
+        v = float(value)
+        ok = math.isfinite(v) and (v >= low if closed_low else v > low) and v <= high
+    if not ok:
+        bracket = "[" if closed_low else "("
+        raise ValueError(f"{name} must be a number in {bracket}{low:g}, {high:g}], got {value!r}")
+    return float(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The constructor arguments of the FlexPPM environments, validated at construction.
+
+    - `links`: 0-based links whose three PZT pairs are observed and actuated (the others
+      are not simulated: links are decoupled under KED). (0, 1, 2) for FlexPPM-v0,
+      (0,) for FlexPPMLink1-v0.
+    - `scenario`: "paper-circle", "point-to-point", "random-smooth", a trajectory
+      (`flexjax.PaperCircle`, `PointToPoint`, `RandomSmooth`) or a sequence of
+      trajectories of one timing (the pool).
+    - `scenario_options`: keyword arguments of the family (`PaperCircle(**o)`,
+      `PointToPoint(**o)`, `RandomSmooth.sample(key, **o)`).
+    - `scenario_pool`, `scenario_seed`: random-smooth episodes draw from a pool of
+      `scenario_pool` trajectories picked by `scenario_seed` (use another seed for
+      held-out evaluation); each reset picks one at random.
+    - `control_period`: env step in s, a whole multiple of `dt` (default 1 ms, see
+      `envs.flex_ppm`); `dt`: plant step (default 0.1 ms, MODEL.md §9).
+    - `r_sim`: simulated modes per link; `saturation`: amplifier limit (V);
+      `action_scale`: volts per unit action (≤ saturation); `sensor_noise`: σ (V).
+    - `randomize`: relative spreads of the plant per episode, keys of `RANDOMIZABLE`
+      (e.g. {"frequency": 0.05, "damping": 0.3}); see `randomize_constants`.
+    - `reward_weights`: `flexjax.objective.ObjectiveWeights` (or a dict of its fields).
+    - `history`: sensor samples in the observation (current and history − 1 past).
+    """
+
+    links: tuple[int, ...] = (0, 1, 2)
+    scenario: Any = "paper-circle"
+    scenario_options: Mapping[str, Any] | None = None
+    scenario_pool: int = 16
+    scenario_seed: int = 0
+    control_period: float = 1e-3
+    dt: float = 1e-4
+    r_sim: int = 5
+    saturation: float = 150.0
+    action_scale: float = 20.0
+    sensor_noise: float = 0.0
+    randomize: Mapping[str, float] | None = None
+    reward_weights: Any = None
+    history: int = 3
+
+    def __post_init__(self) -> None:
+        links = tuple(self.links)
+        if (
+            not links
+            or len(set(links)) != len(links)
+            or any(not isinstance(i, (int, np.integer)) or not 0 <= int(i) < 3 for i in links)
+        ):
+            raise ValueError(
+                f"links must be distinct 0-based link indices in 0 … 2, got {self.links!r}"
+            )
+        object.__setattr__(self, "links", tuple(sorted(int(i) for i in links)))
+        if isinstance(self.scenario, str) and self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; choose one of {SCENARIOS}")
+        for name in ("scenario_pool", "history"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"{name} must be an integer ≥ 1, got {value!r}")
+        if not isinstance(self.scenario_seed, (int, np.integer)):
+            raise ValueError(f"scenario_seed must be an integer, got {self.scenario_seed!r}")
+        _finite("dt", self.dt, 0.0, 1.0, closed_low=False)
+        _finite("control_period", self.control_period, 0.0, 10.0, closed_low=False)
+        _finite("saturation", self.saturation, 0.0, 1e4, closed_low=False)
+        _finite("action_scale", self.action_scale, 0.0, self.saturation, closed_low=False)
+        _finite("sensor_noise", self.sensor_noise, 0.0, 1e3)
+        spreads = dict(self.randomize or {})
+        unknown = set(spreads) - set(RANDOMIZABLE)
+        if unknown:
+            raise ValueError(f"cannot randomise {sorted(unknown)}; choose among {RANDOMIZABLE}")
+        for name, value in spreads.items():
+            _finite(f"randomize[{name!r}]", value, 0.0, 0.5)
+        object.__setattr__(self, "reward_weights", _as_weights(self.reward_weights))
+        if self.scenario_options is not None and not isinstance(self.scenario_options, Mapping):
+            raise ValueError(f"scenario_options must be a dict, got {self.scenario_options!r}")
+        # Validates dt, control_period (whole multiple), r_sim and saturation.
+        self.plant_params()
+
+    def plant_params(self) -> PlantParams:
+        """The flexjax plant (all three links) at the env's control period."""
+        return PlantParams(
+            modal=ModalParams(r_sim=self.r_sim, r_ctrl=min(3, self.r_sim)),
+            dt=self.dt,
+            control_period=self.control_period,
+            v_saturation=self.saturation,
+        )
+
+    def spread(self) -> np.ndarray:
+        spreads = dict(self.randomize or {})
+        return np.asarray([float(spreads.get(name, 0.0)) for name in RANDOMIZABLE])
+
+    def trajectories(self, dtype=None) -> list:
+        """The trajectories of the pool."""
+        options = dict(self.scenario_options or {})
+        scenario = self.scenario
+        try:
+            if scenario == "paper-circle":
+                return [PaperCircle(**options)]
+            if scenario == "point-to-point":
+                home = np.asarray(HOME_POSE)
+                options.setdefault("start", home)
+                options.setdefault("end", home + np.asarray([0.015, 0.010, math.radians(2.0)]))
+                options["start"] = jnp.asarray(options["start"], dtype=dtype)
+                options["end"] = jnp.asarray(options["end"], dtype=dtype)
+                return [PointToPoint(**options)]
+            if scenario == "random-smooth":
+                keys = jax.random.split(
+                    jax.random.PRNGKey(int(self.scenario_seed)), self.scenario_pool
+                )
+                return [RandomSmooth.sample(k, dtype=dtype, **options) for k in keys]
+        except TypeError as error:
+            raise ValueError(f"bad scenario_options for {scenario!r}: {error}") from error
+        if isinstance(scenario, (PaperCircle, PointToPoint, RandomSmooth)):
+            return [scenario]
+        if (
+            isinstance(scenario, Sequence)
+            and scenario
+            and all(isinstance(s, (PaperCircle, PointToPoint, RandomSmooth)) for s in scenario)
+        ):
+            return list(scenario)
+        raise ValueError(
+            f"scenario must be one of {SCENARIOS}, a flexjax trajectory or a sequence of them, "
+            f"got {scenario!r}"
+        )
+
+    def episode_steps(self) -> int:
+        """Env steps of one episode (N_c of the pool's timing)."""
+        duration = float(self.trajectories()[0].duration)
+        return int(round(duration / self.control_period))
+
+    def build(self) -> tuple[EnvParams, list]:
+        """EnvParams (JAX default float dtype) and the pool's trajectories."""
+        dtype = jnp.result_type(float)
+        plant = self.plant_params()
+        full = model_constants(plant, dtype=dtype)
+        constants = select_links(full, self.links)
+        trajectories = self.trajectories(dtype)
+        spread = self.spread()
+        randomized = bool(np.any(spread > 0))
+        rows, first, rest_s = _pool_rows(
+            trajectories, plant, full, self.links, dtype, drive_ready=not randomized
+        )
+        n_steps = rows.shape[1]
+        pool = ScenarioPool(
+            rows=rows,
+            first=first,
+            substeps=plant.substeps,
+            n_links=len(self.links),
+            n_modes=full.r_sim,
+            drive_ready=not randomized,
+        )
+        params = EnvParams(
+            constants=constants,
+            pool=pool,
+            action_scale=jnp.asarray(self.action_scale, dtype),
+            noise_sigma=jnp.asarray(self.sensor_noise, dtype),
+            spread=jnp.asarray(spread, dtype),
+            weights=self.reward_weights,
+            n_steps=n_steps,
+            max_steps=n_steps,
+            history=self.history,
+            rest_s=rest_s,
+            noisy=self.sensor_noise > 0,
+            randomized=randomized,
+        )
+        return params, trajectories
+
+
+def _pool_rows(trajectories, plant: PlantParams, full: ModelConstants, links, dtype, drive_ready):
+    """Sample each trajectory (raising on unreachable poses) and pack the pool's rows."""
+    k = plant.substeps
+    index = np.asarray(links)
+    rows, firsts, timing = [], [], None
+    for trajectory in trajectories:
+        this = (float(trajectory.duration), float(trajectory.motion_time))
+        if timing is None:
+            timing = this
+        elif not np.allclose(this, timing, rtol=0, atol=1e-12):
+            raise ValueError(
+                "the trajectories of a pool must share duration and motion time, got "
+                f"{timing} and {this} (s)"
+            )
+        scenario = make_scenario(trajectory, plant.geometry, plant.dt, k, dtype=dtype)
+        n_c = scenario.since_stop.shape[0] // k
+
+        def per_step(x: Array, n_c: int = n_c) -> np.ndarray:  # (N, ..., 3) → (N_c, k·…·L)
+            return np.asarray(x)[..., index].reshape(n_c, -1)
+
+        if drive_ready:
+            drive = rigid_drive(scenario, full)
+            forcing = [
+                np.asarray(drive.dq)[:, index].reshape(n_c, -1),
+                np.asarray(drive.dv)[:, index].reshape(n_c, -1),
+            ]
+        else:
+            nodes = scenario.nodes
+            slider = nodes.rho_dd * jnp.sin(full.guide_angle - nodes.beta)  # (N, K, 3)
+            forcing = [per_step(slider), per_step(nodes.beta_dd)]
+        since = np.asarray(scenario.since_stop).reshape(n_c, k)
+        t_samples = np.asarray(scenario.t_samples)
+        since_samples = t_samples - float(trajectory.motion_time)  # (N_c + 1,)
+        rho_dd = np.asarray(scenario.samples.rho_dd)  # (N_c + 1, 3)
+        parts = [
+            *forcing,
+            per_step(scenario.mid.beta_d**2),
+            since,
+            rho_dd[1:],
+            since_samples[1:, None],
+        ]
+        rows.append(np.concatenate(parts, axis=-1))
+        firsts.append(np.concatenate([rho_dd[0], since_samples[:1]]))
+    rest_s = timing[0] - timing[1]
+    return jnp.asarray(np.stack(rows), dtype), jnp.asarray(np.stack(firsts), dtype), rest_s

@@ -1,0 +1,369 @@
+"""`FlexPPMVectorEnv`: N FlexPPM environments stepped in one jitted, vmapped call.
+
+A native `gymnasium.vector.VectorEnv` (`gymnasium.make_vec(id, num_envs=N,
+vectorization_mode="vector_entry_point")`): every `step` is one ahead-of-time compiled
+call of `envs.functional.step` vmapped over the environments, batch axis last inside
+(every elementwise loop then runs over N contiguous values), with the autoreset folded
+into the same call.
+
+Autoreset (`metadata["autoreset_mode"]`, set by the `autoreset_mode` argument):
+
+- `AutoresetMode.NEXT_STEP` (default, Gymnasium's): the step after an episode ends
+  resets that environment: its action is ignored and it returns the reset observation,
+  reward 0, terminated = truncated = False.
+- `AutoresetMode.SAME_STEP`: an environment that ends is reset in the same step; the
+  returned observation is the reset one, the last one is `info["final_obs"]` (and its
+  info `info["final_info"]`), masked by `info["_final_obs"]`.
+
+Seeding matches the single environment: `reset(seed=s)` seeds environment i with s + i,
+and each later reset of environment i (auto or not) draws from the same key chain as a
+`FlexPPMEnv` reset with seed s + i, so N single environments given the same seeds and
+actions produce the same data (up to round-off of the vectorised arithmetic).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from gymnasium import logger, spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from envs import functional as F
+from envs._packing import cached, structure_key
+from envs._unroll import unrolled
+from envs.flex_ppm import FlexPPMEnv, Program, _reason, jax_key, program
+
+__all__ = ["FlexPPMVectorEnv", "VectorProgram"]
+
+
+class VectorProgram:
+    """The compiled vector step and reset of one configuration and batch size.
+
+    Arrays are batch-last inside: episodes (E, N), carry (S, N), chains (N, 2) uint32.
+    `step(small, rows, episodes, carry, chains, actions, mask) -> (episodes, carry,
+    chains, host, final_obs)`, host (N, H) as `Program`'s host part; `mask` (N,) marks the
+    environments to reset (NEXT_STEP: before their step; SAME_STEP: ignored, the ended
+    ones are reset after theirs).
+    """
+
+    def __init__(self, params: F.EnvParams, num_envs: int, same_step: bool):
+        single = program(params)
+        self.single = single
+        n = num_envs
+        h0 = single.dynamic_packer.size
+        obs_cols = slice(single.obs.start - h0, single.obs.stop - h0)
+        terminated, truncated = single.terminated - h0, single.truncated - h0
+
+        def resets(p, chains):
+            keys = jax.vmap(jax.random.split)(chains)  # (N, 2, 2)
+            minus = jnp.full((n,), -1, jnp.int32)
+            episodes, dynamic, host = jax.vmap(
+                single.env_reset, in_axes=(None, 0, 0), out_axes=(-1, -1, 0)
+            )(p, keys[:, 1], minus)
+            return keys[:, 0], episodes, dynamic, host
+
+        def select(mask, new, old, axis):
+            shape = [1] * old.ndim
+            shape[axis] = n
+            return jnp.where(mask.reshape(shape), new, old)
+
+        def core(p, episodes, carry, actions, rows):
+            last = -1
+            states = jax.vmap(single.state, in_axes=last, out_axes=last)(episodes, carry)
+            keys = jax.vmap(jax.random.fold_in, in_axes=last, out_axes=last)(
+                states.key, states.step
+            )
+            obs, states, reward, terminated_, truncated_, info = F.step_batch(
+                keys, states, actions.T, p, rows
+            )
+            dynamic = jax.vmap(single.pack_dynamic, in_axes=last, out_axes=last)(states)
+            host = jax.vmap(single.pack_host, in_axes=last, out_axes=0)(
+                obs, reward, terminated_, truncated_, info
+            )
+            return dynamic, host
+
+        def step(small, rows, episodes, carry, chains, actions, mask):
+            p = single.full_params(small, rows)
+            scenario = episodes[single.scenario_index].astype(jnp.int32)
+            index = jnp.minimum(carry[single.step_index].astype(jnp.int32), rows.shape[1] - 1)
+            # Environments started together stay in lockstep (same scenario row): then one
+            # row serves all, otherwise each env's row is gathered, batch last (W, N).
+            lockstep = jnp.all(scenario == scenario[0]) & jnp.all(index == index[0])
+            dynamic, host = jax.lax.cond(
+                lockstep,
+                lambda: core(p, episodes, carry, actions, rows[scenario[0], index[0]]),
+                lambda: core(p, episodes, carry, actions, rows[scenario, index].T),
+            )
+            final_obs = host[:, obs_cols]
+            if same_step:
+                mask = (host[:, terminated] > 0) | (host[:, truncated] > 0)
+
+            def with_resets(args):
+                episodes, dynamic, host, chains = args
+                new_chains, r_episodes, r_dynamic, r_host = resets(p, chains)
+                if same_step:  # keep the step's reward, flags and info; reset obs
+                    r_host = host.at[:, obs_cols].set(r_host[:, obs_cols])
+                return (
+                    select(mask, r_episodes, episodes, 1),
+                    select(mask, r_dynamic, dynamic, 1),
+                    select(mask, r_host, host, 0),
+                    select(mask, new_chains, chains, 0),
+                )
+
+            episodes, dynamic, host, chains = jax.lax.cond(
+                jnp.any(mask), with_resets, lambda a: a, (episodes, dynamic, host, chains)
+            )
+            return episodes, dynamic, chains, host, final_obs
+
+        def reset(small, rows, episodes, carry, chains, mask, scenario):
+            p = single.full_params(small, rows)
+            keys = jax.vmap(jax.random.split)(chains)
+            r_episodes, r_dynamic, r_host = jax.vmap(
+                single.env_reset, in_axes=(None, 0, 0), out_axes=(-1, -1, 0)
+            )(p, keys[:, 1], scenario)
+            return (
+                select(mask, r_episodes, episodes, 1),
+                select(mask, r_dynamic, carry, 1),
+                select(mask, keys[:, 0], chains, 0),
+                r_host,
+            )
+
+        dtype = single.dtype
+        self.episodes_shape = jax.ShapeDtypeStruct((single.episode_packer.size, n), dtype)
+        self.carry_shape = jax.ShapeDtypeStruct((h0, n), dtype)
+        chains = jax.ShapeDtypeStruct((n, 2), jnp.uint32)
+        actions = jax.ShapeDtypeStruct((n, params.n_actions), jnp.float32)
+        mask = jax.ShapeDtypeStruct((n,), jnp.bool_)
+        scenario = jax.ShapeDtypeStruct((n,), jnp.int32)
+        fixed = (single.small_shape, single.rows_shape, self.episodes_shape, self.carry_shape)
+        # episodes, carry and chains are donated: the env keeps only the new ones.
+        donate = (2, 3, 4)
+        self.step = (
+            jax.jit(unrolled(step), donate_argnums=donate)
+            .lower(*fixed, chains, actions, mask)
+            .compile()
+        )
+        self.reset = jax.jit(reset).lower(*fixed, chains, mask, scenario).compile()
+        self.h0 = h0
+
+
+def vector_program(params: F.EnvParams, num_envs: int, same_step: bool) -> VectorProgram:
+    small = params.replace(pool=params.pool.replace(rows=None))
+    key = ("vector", num_envs, same_step, structure_key(small, params.pool.rows))
+    return cached(key, lambda: VectorProgram(params, num_envs, same_step))
+
+
+class FlexPPMVectorEnv(VectorEnv):
+    """`num_envs` FlexPPM environments (keyword arguments as `FlexPPMEnv`).
+
+    `max_episode_steps` (passed by `gymnasium.make_vec` from the registration) truncates
+    episodes earlier than the scenario's end when it is smaller (with a warning, since it
+    usually means a configuration whose episode is longer than the registered default).
+    """
+
+    metadata = {
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+        "render_modes": ["rgb_array"],
+        "render_fps": 50,
+    }
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        *,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        max_episode_steps: int | None = None,
+        render_mode: str | None = None,
+        **kwargs: Any,
+    ):
+        if not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValueError(f"num_envs must be an integer ≥ 1, got {num_envs!r}")
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.metadata = dict(self.metadata, autoreset_mode=mode)
+        self.autoreset_mode = mode
+        self.render_mode = render_mode
+        self.num_envs = num_envs
+        self.config = F.EnvConfig(**kwargs)
+        params, self.trajectories = self.config.build()
+        if max_episode_steps is not None:
+            if not (isinstance(max_episode_steps, int) and max_episode_steps >= 1):
+                raise ValueError(
+                    f"max_episode_steps must be an integer ≥ 1, got {max_episode_steps!r}"
+                )
+            if max_episode_steps < params.n_steps:
+                logger.warn(
+                    f"max_episode_steps={max_episode_steps} ends episodes before the scenario's "
+                    f"{params.n_steps} steps; pass max_episode_steps={params.n_steps} to run "
+                    "whole episodes"
+                )
+                params = params.replace(max_steps=max_episode_steps)
+        self.params = params
+        self.episode_steps = params.max_steps
+        self.links = self.config.links
+        self.plant_params = self.config.plant_params()
+        low, high = F.observation_bounds(params)
+        self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (params.n_actions,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.program = vector_program(params, num_envs, mode == AutoresetMode.SAME_STEP)
+        single = self.program.single
+        self._single = single
+        self._small = single.pack_params(params)
+        self._rows = params.pool.rows
+        self._episodes = jnp.zeros(self.program.episodes_shape.shape, single.dtype)
+        self._carry = jnp.zeros(self.program.carry_shape.shape, single.dtype)
+        self._chains: jax.Array | None = None
+        self._needs_reset = np.zeros(num_envs, bool)
+        self._started = False
+        self._render_env: FlexPPMEnv | None = None
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        n = self.num_envs
+        if seed is None or isinstance(seed, int):
+            super().reset(seed=seed)  # seeds self._np_random
+        else:
+            super().reset(seed=next((s for s in seed if s is not None), None))
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"seed needs {n} entries, got {len(seeds)}")
+        mask = np.ones(n, bool)
+        scenario = np.full(n, -1, np.int32)
+        options = options or {}
+        if "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], bool).reshape(n)
+        if "scenario" in options:
+            scenario = np.broadcast_to(np.asarray(options["scenario"], np.int32), (n,)).copy()
+            if np.any((scenario < 0) | (scenario >= self.params.pool.n_scenarios)):
+                raise ValueError(f"options['scenario'] out of range: {options['scenario']!r}")
+        chains = np.zeros((n, 2), np.uint32) if self._chains is None else np.array(self._chains)
+        for i, s in enumerate(seeds):
+            if not mask[i]:
+                continue
+            if s is not None:
+                chains[i] = np.asarray(jax_key(s))
+            elif self._chains is None:
+                chains[i] = np.asarray(jax_key(int(self.np_random.integers(2**31))))
+        out = self.program.reset(
+            self._small, self._rows, self._episodes, self._carry, chains, mask, scenario
+        )
+        self._episodes, self._carry, self._chains, host = out
+        host = np.asarray(host)
+        self._needs_reset = np.zeros(n, bool)
+        self._started = True
+        single = self._single
+        h0 = self.program.h0
+        obs = host[:, single.obs.start - h0 : single.obs.stop - h0].astype(np.float32)
+        scalars = host[:, single.scalars.start - h0 : single.scalars.stop - h0]
+        ones = np.ones(n, bool)
+        info = {"t": scalars[:, 0].copy(), "_t": ones, "since_stop": scalars[:, 1].copy(),
+                "_since_stop": ones.copy()}  # fmt: skip
+        return obs, info
+
+    def step(
+        self, actions: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions, dtype=np.float32)
+        n = self.num_envs
+        shape = (n, self.params.n_actions)
+        if a.shape != shape:
+            raise ValueError(f"actions must have shape {shape}, got {a.shape}")
+        mask = self._needs_reset
+        stepped = ~mask if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.ones(n, bool)
+        if not np.isfinite(a[stepped]).all():
+            rows, cols = np.nonzero(~np.isfinite(a) & stepped[:, None])
+            raise ValueError(
+                "actions have non-finite entries at (env, index) "
+                f"{list(zip(rows.tolist(), cols.tolist(), strict=True))} (actions must be "
+                "finite; values outside [-1, 1] are clipped)"
+            )
+        out = self.program.step(
+            self._small, self._rows, self._episodes, self._carry, self._chains, a, mask
+        )
+        self._episodes, self._carry, self._chains = out[0], out[1], out[2]
+        host = np.asarray(out[3])
+        single = self._single
+        h0 = self.program.h0
+        scalars = host[:, single.scalars.start - h0 : single.scalars.stop - h0]
+        obs = host[:, single.obs.start - h0 : single.obs.stop - h0].astype(np.float32)
+        reward = host[:, single.reward - h0].copy()
+        terminated = host[:, single.terminated - h0] > 0
+        truncated = host[:, single.truncated - h0] > 0
+        ones = np.ones(n, bool)
+        info: dict[str, Any] = {}
+        for j, name in enumerate(("t", "since_stop", "cost", "vib_energy", "w_patch_max")):
+            info[name] = scalars[:, j].copy()
+            info["_" + name] = ones
+        info["w_probe"] = host[:, single.w_probe.start - h0 : single.w_probe.stop - h0].copy()
+        info["_w_probe"] = ones
+        info["v_act"] = host[:, single.v_act.start - h0 : single.v_act.stop - h0].copy()
+        info["_v_act"] = ones
+        if terminated.any():
+            reasons = np.full(n, None, dtype=object)
+            for i in np.flatnonzero(terminated):
+                reasons[i] = _reason(scalars[i].tolist())
+            info["termination_reason"] = reasons
+            info["_termination_reason"] = terminated.copy()
+        done = terminated | truncated
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            final_obs = np.asarray(out[4]).astype(np.float32)
+            finals = np.full(n, None, dtype=object)
+            for i in np.flatnonzero(done):
+                finals[i] = final_obs[i]
+            info["final_obs"] = finals
+            info["_final_obs"] = done.copy()
+            info["final_info"] = {
+                k: v for k, v in info.items() if k not in ("final_obs", "_final_obs")
+            }
+            info["_final_info"] = done.copy()
+            self._needs_reset = np.zeros(n, bool)
+        else:
+            self._needs_reset = done
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        if self.render_mode is None:
+            logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        if self._render_env is None:
+            self._render_env = FlexPPMEnv(render_mode="rgb_array", **_config_kwargs(self.config))
+        frames = []
+        env = self._render_env
+        for i in range(self.num_envs):
+            env._episode = self._episodes[:, i]
+            env._carry = jnp.concatenate(
+                [self._carry[:, i], jnp.zeros(self._single.host_packer.size, self._single.dtype)]
+            )
+            frames.append(env.render())
+        return tuple(frames)
+
+    def state(self) -> F.EnvState:
+        """The batched EnvState (leading axis N; privileged: the true plant states)."""
+        single: Program = self._single
+        return jax.vmap(single.state, in_axes=(-1, -1))(self._episodes, self._carry)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self._render_env = None
+
+
+def _config_kwargs(config: F.EnvConfig) -> dict[str, Any]:
+    import dataclasses
+
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}

@@ -1,0 +1,101 @@
+"""The native vector env: equal to N single envs, autoreset modes, info layout."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import envs
+from envs.vector import FlexPPMVectorEnv
+from tests.envs.conftest import SHORT
+
+N = 3
+KWARGS = dict(SHORT, sensor_noise=0.005, randomize={"frequency": 0.05})
+
+
+def _singles(n_steps, actions, seed):
+    """N single envs stepped with the same seeds and actions, reset when done (the
+    NEXT_STEP convention: the step after the end returns the reset observation)."""
+    out = []
+    for i in range(N):
+        env = envs.make("flexjax/FlexPPMLink1-v0", **KWARGS)
+        obs, _ = env.reset(seed=seed + i)
+        rows, pending = [(obs, 0.0, False, False)], False
+        for n in range(n_steps):
+            if pending:
+                obs, _ = env.reset()
+                rows.append((obs, 0.0, False, False))
+                pending = False
+                continue
+            obs, reward, terminated, truncated, _ = env.step(actions[n, i])
+            rows.append((obs, reward, terminated, truncated))
+            pending = terminated or truncated
+        out.append(rows)
+        env.close()
+    return out
+
+
+def test_vector_env_equals_single_envs_through_autoresets():
+    rng = np.random.default_rng(0)
+    n_steps = 70  # two autoresets of the 30-step episode
+    actions = rng.uniform(-1, 1, (n_steps, N, 3)).astype(np.float32)
+    venv = gymnasium.make_vec(
+        "flexjax/FlexPPMLink1-v0", num_envs=N, vectorization_mode="vector_entry_point", **KWARGS
+    )
+    obs, _ = venv.reset(seed=11)
+    rows = [(obs, np.zeros(N), np.zeros(N, bool), np.zeros(N, bool))]
+    for n in range(n_steps):
+        obs, reward, terminated, truncated, info = venv.step(actions[n])
+        rows.append((obs, reward, terminated, truncated))
+    venv.close()
+    singles = _singles(n_steps, actions, seed=11)
+    for i in range(N):
+        for n, (v, s) in enumerate(zip(rows, singles[i], strict=True)):
+            np.testing.assert_allclose(v[0][i], s[0], rtol=1e-5, atol=1e-6, err_msg=f"obs {n}")
+            np.testing.assert_allclose(v[1][i], s[1], rtol=1e-9, atol=1e-15, err_msg=f"reward {n}")
+            assert (bool(v[2][i]), bool(v[3][i])) == (s[2], s[3]), n
+    assert sum(bool(r[3].any()) for r in rows) == 2
+
+
+def test_same_step_autoreset_reports_final_observation():
+    venv = FlexPPMVectorEnv(2, autoreset_mode="SameStep", **SHORT)
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    first, _ = venv.reset(seed=0)
+    action = np.full((2, 9), 0.2, np.float32)
+    for _ in range(29):
+        obs, _, _, truncated, info = venv.step(action)
+        assert not truncated.any() and "final_obs" not in info
+    obs, reward, terminated, truncated, info = venv.step(action)
+    assert truncated.all() and not terminated.any()
+    assert info["_final_obs"].all() and info["final_obs"][0].shape == (32,)
+    np.testing.assert_array_equal(obs, first)  # already reset (deterministic plant)
+    assert info["final_obs"][0][27] == pytest.approx(1.0)  # progress of the last sample
+    assert info["final_info"]["t"][0] == pytest.approx(0.03)
+    assert np.all(reward < 0)
+
+
+def test_next_step_autoreset_ignores_the_action_after_the_end():
+    venv = FlexPPMVectorEnv(2, **SHORT)
+    first, _ = venv.reset(seed=0)
+    for _ in range(30):
+        venv.step(np.zeros((2, 9), np.float32))
+    obs, reward, terminated, truncated, info = venv.step(np.full((2, 9), np.nan, np.float32))
+    np.testing.assert_array_equal(obs, first)
+    np.testing.assert_array_equal(reward, 0.0)
+    assert not (terminated | truncated).any()
+    with pytest.raises(ValueError, match=r"\(0, 0\)"):
+        venv.step(np.full((2, 9), np.nan, np.float32))
+    assert set(info) >= {"t", "_t", "w_probe", "_w_probe", "v_act"}
+
+
+def test_vector_bad_arguments_raise():
+    with pytest.raises(ValueError, match="num_envs"):
+        FlexPPMVectorEnv(0)
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        FlexPPMVectorEnv(2, autoreset_mode="Disabled")
+    venv = FlexPPMVectorEnv(2, **SHORT)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        venv.step(np.zeros((3, 9), np.float32))
