@@ -274,14 +274,14 @@ def rollout_batch(
     P(mesh_axis))`). With a one-device mesh this is the unsharded computation.
     """
     batched = tuple(batched)
+    unknown = set(batched) - set(_BATCHABLE)
+    if unknown:
+        raise ValueError(f"cannot batch {sorted(unknown)}; choose among {_BATCHABLE}")
     if mesh is not None:
         return _sharded_rollout_batch(
             mesh, mesh_axis, constants, drive, controller, controller_params, controller_state,
             initial_state, record, batched, unroll, noise, checkpoint_every,
         )  # fmt: skip
-    unknown = set(batched) - set(_BATCHABLE)
-    if unknown:
-        raise ValueError(f"cannot batch {sorted(unknown)}; choose among {_BATCHABLE}")
     if initial_state is None:
         if "initial_state" in batched:
             raise ValueError("initial_state is named in batched but is None")
@@ -385,14 +385,7 @@ def _sharded_rollout_batch(
         raise ValueError(
             f"batch size {size} is not a multiple of the {devices} devices of mesh axis {axis!r}"
         )
-    order = (
-        "constants",
-        "drive",
-        "controller_params",
-        "controller_state",
-        "initial_state",
-        "noise",
-    )
+    order = _BATCHABLE  # the positional order of `local` below
     specs = tuple(PartitionSpec(axis) if name in batched else PartitionSpec() for name in order)
 
     def local(c, d, p, s, i, n):
