@@ -559,14 +559,6 @@ def check_varying(constants: ModelConstants, varying: Sequence[str]) -> None:
             )
 
 
-def _to_last(tree: Any) -> Any:
-    return jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), tree)
-
-
-def _to_first(tree: Any) -> Any:
-    return jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), tree)
-
-
 def rollout_draws(
     constants: ModelConstants,
     varying: Sequence[str],
@@ -586,7 +578,14 @@ def rollout_draws(
     of B small batched ones). The same per-sample step as `rollout_batch`
     (`flexjax.rollout`), batch axis last inside, first outside; `controller_params` and
     `controller_state` are shared by all members (the state is broadcast)."""
-    from flexjax.rollout import _by_sample, _sample_step, _sample_times, _scan
+    from flexjax.rollout import (
+        _by_sample,
+        _sample_step,
+        _sample_times,
+        _scan,
+        _to_first,
+        _to_last,
+    )
 
     names = _array_fields(constants)
     size = initial_state.q.shape[0]

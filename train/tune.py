@@ -50,6 +50,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flexjax.metrics import METRIC_KEYS
+
 __all__ = [
     "CONTROLLER_NAMES",
     "DEFAULT_OUT",
@@ -64,19 +66,7 @@ __all__ = [
 
 DEFAULT_OUT = "results/tune/gains.json"
 CONTROLLER_NAMES = ("paper_emc", "imsc", "tuned_emc")
-TABLE_KEYS = (
-    "loss",
-    "rms_motion_mm",
-    "rms_residual_mm",
-    "peak_residual_mm",
-    "settling_s",
-    "reduction_mode1_pct",
-    "reduction_mode2_pct",
-    "v_peak",
-    "v_rms",
-    "control_energy",
-    "vib_energy",
-)
+TABLE_KEYS = ("loss", *METRIC_KEYS)
 VALIDATION_SEED_OFFSET = 1000
 TEST_SEED_OFFSET = 2000
 
@@ -332,9 +322,7 @@ def _json_value(value: Any) -> Any:
 
 def held_out_json(table: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """{"held_out": {NAME: {METRIC: value}}}: headline keys, their .std, n_runs, n_diverged."""
-    from flexjax.metrics import METRIC_KEYS
-
-    keys = ("loss", *METRIC_KEYS)
+    keys = TABLE_KEYS
     out = {}
     for name, summary in table.items():
         row = {}
