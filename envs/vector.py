@@ -23,6 +23,8 @@ actions produce the same data (up to round-off of the vectorised arithmetic).
 
 from __future__ import annotations
 
+import os
+import time
 from typing import Any
 
 import jax
@@ -38,6 +40,24 @@ from envs._unroll import unrolled
 from envs.flex_ppm import FlexPPMEnv, Program, _host, _reason, _split, jax_key, program
 
 __all__ = ["FlexPPMVectorEnv", "VectorProgram"]
+
+# How long the host polls a step's result before it blocks on it (s). XLA:CPU runs a
+# step of many environments on a worker thread; a host thread that blocks is then woken
+# by that worker, which on a virtual machine (a cross-vCPU wake-up) costs tens of µs,
+# as much as a third of a 256-environment step on a 2-core VM (measured: a float64
+# step 190 µs blocking, 114 µs polling; on one core the two are equal). The bound
+# keeps a slow step (thousands of environments) from spinning a core for long.
+POLL_S = 2e-3
+_yield = getattr(os, "sched_yield", lambda: None)  # lets the worker run on a busy core
+
+
+def _fetch(array: jax.Array) -> np.ndarray:
+    """`np.asarray(array)`, polling `is_ready()` for up to `POLL_S` seconds first."""
+    if not array.is_ready():
+        deadline = time.perf_counter() + POLL_S
+        while not array.is_ready() and time.perf_counter() < deadline:
+            _yield()
+    return np.asarray(array)
 
 
 class VectorProgram:
@@ -308,7 +328,7 @@ class FlexPPMVectorEnv(VectorEnv):
         at = np.ascontiguousarray(a.T)
         self._carry, host = call(self._small, self._rows, self._episodes, self._carry, at)
         self._steps += 1
-        host = np.asarray(host)  # (H, N): rows are contiguous per quantity
+        host = _fetch(host)  # (H, N): rows are contiguous per quantity
         lay = self._single.host
         same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
         if not same_step and mask.any():
@@ -367,12 +387,12 @@ class FlexPPMVectorEnv(VectorEnv):
             self._small, self._rows, self._episodes, self._carry, chains, mask, scenario
         )
         self._episodes, self._carry, self._chains, host, scenarios = out
-        self._scenarios = np.asarray(scenarios)
+        self._scenarios = _fetch(scenarios)
         self._steps[mask] = 0
         self._lockstep = bool(
             (self._scenarios == self._scenarios[0]).all() and (self._steps == self._steps[0]).all()
         )
-        return np.asarray(host)
+        return _fetch(host)
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
