@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -86,6 +86,7 @@ __all__ = [
     "select_links",
     "step",
     "step_batch",
+    "step_batch_loaded",
     "step_rows",
 ]
 
@@ -687,15 +688,35 @@ def step_batch(
     step's cost accumulated in the loop (as `integrate` does: no stacked states to write
     and read back).
     """
+    return step_batch_loaded(lambda: (keys, states, params, rows), actions)
+
+
+def step_batch_loaded(
+    load: Callable[[], tuple[Array, EnvState, EnvParams, Array]], actions: Array
+) -> tuple[Array, EnvState, Array, Array, Array, dict[str, Array]]:
+    """`step_batch` of the (keys, states, params, rows) that `load()` returns.
+
+    `load` is called inside the loop over the plant steps and again for the step's end,
+    so that a caller holding packed arrays can unpack them there: XLA then fuses the
+    slicing into the loop's kernels instead of materialising every field as a kernel of
+    its own before the loop (on XLA:CPU a computation of more than 8 kernels runs as a
+    dependency graph over the thread pool, tens of µs of hand-offs per step; see
+    `envs.flex_ppm.Program._step_fn`). Each plant step reads its row's forcing at its
+    own index, and the held voltages are recomputed in the loop (45 products per
+    environment) for the same reason.
+    """
     last = -1
+    keys, states, params, rows = load()
     shared = rows.ndim == 1  # every environment at the same row (lockstep)
     row_axis = None if shared else last
     n_envs = actions.shape[-1]
     dtype = states.plant_state.q.dtype
-    plant = states.plant
-    per_env = plant.omega.ndim == states.plant_state.q.ndim  # else one plant for all
+    per_env = states.plant.omega.ndim == states.plant_state.q.ndim  # else one plant for all
     plant_axis = last if per_env else None
-    rest = states.replace(plant=None)
+    # Actions as (L, m, N): `_voltages`' reshape to (L, m) is then no operation (under vmap
+    # a reshape moves the batch axis first, and the contraction back: transposes).
+    n_links, m = params.constants.sensor_matrix.shape[:2]
+    actions = actions.reshape(n_links, m, n_envs)
 
     def batched(fn, *axes):
         """vmap of fn(state, ...) over (rest of the state, plant, *args)."""
@@ -705,56 +726,56 @@ def step_batch(
             out_axes=last,
         )
 
-    # Actions as (L, m, N): `_voltages`' reshape to (L, m) is then no operation (under vmap
-    # a reshape moves the batch axis first, and the contraction back: transposes).
-    n_links, m = params.constants.sensor_matrix.shape[:2]
-    actions = actions.reshape(n_links, m, n_envs)
-    v_cmd, v_act, force_per_mass, nonfinite = batched(_voltages, last, None)(
-        rest, plant, actions, params
-    )
-    if shared and params.pool.drive_ready:
-        # One row's forcing serves every environment: (k, L, r, 1) broadcasts against the
-        # states (L, r, N) in the loop instead of being copied N times.
-        dq, dv, beta_d_sq = (x[..., None] for x in _forcing(states, params, rows, None))
-    else:
-        dq, dv, beta_d_sq = batched(_forcing, None, row_axis, None)(rest, plant, params, rows, None)
-    fields = params.pool.fields if shared else jax.vmap(params.pool.fields, last, last)
-    since = fields(rows)["since_stop"]  # (k,) or (k, N)
-    coefficients, dt = plant.coefficients, params.constants.dt
-    if not per_env:
-        coefficients = jax.tree.map(lambda x: x[..., None], coefficients)  # (L, r, 1)
+    def voltages(states, params):
+        rest = states.replace(plant=None)
+        return batched(_voltages, last, None)(rest, states.plant, actions, params)
 
-    def cost_of(state, v_cmd, v_act, s, since, j):
+    def cost_of(state, v_cmd, v_act, s, since, j, params):
         """One environment's cost and ∫ energy of plant step j from state s."""
         c = state.plant.constants(params.constants)
         held = _Held(v_cmd, v_act, None, None, None, None, None)
-        t = state.step.astype(dtype) * params.period + j * c.dt
+        t = state.step.astype(dtype) * params.period + j.astype(dtype) * c.dt
         return _plant_cost(params, c, held, s, since, t)
-
-    costs = batched(cost_of, last, last, last, None if shared else 0, None)
 
     # plant_step is elementwise but for β̇²[:, None]: on batch-last arrays, (L, r, N) and
     # β̇² (L, N), it broadcasts as it should, so it runs unvmapped (vmap would move the
     # batch axis first and transpose around every operation). (A single carry array
     # [q, q̇, sums] measured slower here than this tuple.)
-    def one(carry: tuple, x: tuple) -> tuple[tuple, None]:
+    def one(j: Array, carry: tuple) -> tuple:
         s, sums = carry
-        dq_j, dv_j, beta_j, since_j, j = x
-        cost, energy = costs(rest, plant, v_cmd, v_act, s, since_j, j)
-        new = _plant_step(coefficients, dt, s, force_per_mass, (dq_j, dv_j, beta_j))
-        return (new, sums + jnp.stack([cost, energy])), None
+        _, states, params, rows = load()
+        plant, rest = states.plant, states.replace(plant=None)
+        v_cmd, v_act, force_per_mass, _ = voltages(states, params)
+        if shared and params.pool.drive_ready:
+            # One row's forcing serves every environment: (L, r, 1) broadcasts against
+            # the states (L, r, N) instead of being copied N times.
+            dq, dv, beta_d_sq = (x[..., None] for x in _forcing(states, params, rows, j))
+        else:
+            dq, dv, beta_d_sq = batched(_forcing, None, row_axis, None)(
+                rest, plant, params, rows, j
+            )
+        fields = params.pool.fields if shared else jax.vmap(params.pool.fields, last, last)
+        since = fields(rows)["since_stop"][j]  # () or (N,)
+        costs = batched(cost_of, last, last, last, None if shared else last, None, None)
+        cost, energy = costs(rest, plant, v_cmd, v_act, s, since, j, params)
+        coefficients = plant.coefficients
+        if not per_env:
+            coefficients = jax.tree.map(lambda x: x[..., None], coefficients)  # (L, r, 1)
+        new = _plant_step(coefficients, params.constants.dt, s, force_per_mass, (dq, dv, beta_d_sq))
+        return new, sums + jnp.stack([cost, energy])
 
-    index = jnp.arange(params.constants.substeps, dtype=dtype)
-    xs = (dq, dv, beta_d_sq, since, index)  # the loop runs over axis 0
     start = (states.plant_state, jnp.zeros((2, n_envs), dtype))
-    (final, sums), _ = jax.lax.scan(one, start, xs)
+    final, sums = jax.lax.fori_loop(0, params.constants.substeps, one, start)
 
-    def finish(state, key, rows, v_act, nonfinite, final, sums):
+    def finish(state, key, rows, v_act, nonfinite, final, sums, params):
         out = _finish(key, state, params, rows, v_act, nonfinite, final, sums[0], sums[1])
         return *out[:1], out[1].replace(plant=None), *out[2:]
 
-    axes = (last, row_axis, last, last, last, last)
-    out = batched(finish, *axes)(rest, plant, keys, rows, v_act, nonfinite, final, sums)
+    keys, states, params, rows = load()
+    _, v_act, _, nonfinite = voltages(states, params)
+    axes = (last, row_axis, last, last, last, last, None)
+    rest, plant = states.replace(plant=None), states.plant
+    out = batched(finish, *axes)(rest, plant, keys, rows, v_act, nonfinite, final, sums, params)
     return out[0], out[1].replace(plant=plant), *out[2:]
 
 

@@ -94,39 +94,37 @@ class VectorProgram:
             shape[axis] = n
             return jnp.where(mask.reshape(shape), new, old)
 
-        def core(p, episodes, carry, actions, rows):
-            last = -1
-            states = single.batched_state(episodes, carry)
-            if not p.randomized:
-                # Every environment has the nominal plant: pass one (environment 0's, the
-                # same values), which the step reads once instead of N copies.
-                states = states.replace(plant=jax.tree.map(lambda x: x[..., 0], states.plant))
-            keys = jax.vmap(jax.random.fold_in, in_axes=last, out_axes=last)(
-                states.key, states.step
-            )
-            obs, states, reward, terminated_, truncated_, info = F.step_batch(
-                keys, states, actions, p, rows
-            )
+        def core(small, rows, episodes, carry, actions, gathered):
+            def load():
+                # Called where the step reads the fields (see `F.step_batch_loaded`), so
+                # that their slicing fuses into the kernels that read them.
+                p = single.full_params(small, rows)
+                states = single.batched_state(episodes, carry)
+                if not p.randomized:
+                    # Every environment has the nominal plant: pass one (environment 0's,
+                    # the same values), which the step reads once instead of N copies.
+                    states = states.replace(plant=jax.tree.map(lambda x: x[..., 0], states.plant))
+                keys = jax.vmap(jax.random.fold_in, in_axes=-1, out_axes=-1)(
+                    states.key, states.step
+                )
+                scenario = episodes[single.scenario_index].astype(jnp.int32)
+                index = jnp.minimum(carry[single.step_index].astype(jnp.int32), n_rows - 1)
+                if gathered:
+                    return keys, states, p, rows[scenario, index].T  # (W, N)
+                return keys, states, p, rows[scenario[0], index[0]]
+
+            obs, states, reward, terminated_, truncated_, info = F.step_batch_loaded(load, actions)
             dynamic = single.dynamic_packer.pack_batched(_split(states)[0], single.dtype)
             host = single.host_packer.pack_batched(
                 _host(obs, reward, terminated_, truncated_, info), single.dtype
             )
             return dynamic, host
 
-        def rows_of(episodes, carry, rows):
-            scenario = episodes[single.scenario_index].astype(jnp.int32)
-            index = jnp.minimum(carry[single.step_index].astype(jnp.int32), n_rows - 1)
-            return scenario, index
-
         def step_shared(small, rows, episodes, carry, actions):
-            scenario, index = rows_of(episodes, carry, rows)
-            p = single.full_params(small, rows)
-            return core(p, episodes, carry, actions, rows[scenario[0], index[0]])
+            return core(small, rows, episodes, carry, actions, gathered=False)
 
         def step_gathered(small, rows, episodes, carry, actions):
-            scenario, index = rows_of(episodes, carry, rows)
-            p = single.full_params(small, rows)
-            return core(p, episodes, carry, actions, rows[scenario, index].T)  # (W, N)
+            return core(small, rows, episodes, carry, actions, gathered=True)
 
         def reset(small, rows, episodes, carry, chains, mask, scenario):
             p = single.full_params(small, rows)
@@ -246,6 +244,8 @@ class FlexPPMVectorEnv(VectorEnv):
         self._carry = jnp.zeros(self.program.carry_shape.shape, single.dtype)
         self._chains: jax.Array | None = None
         self._needs_reset = np.zeros(num_envs, bool)
+        self._all = np.ones(num_envs, bool)  # the info masks of every-step keys (shared)
+        self._all.flags.writeable = False
         self._started = False
         # Host copies of each environment's scenario and step count (the step's counter
         # advances them all together): lockstep, one pool row for all, changes only on
@@ -328,7 +328,7 @@ class FlexPPMVectorEnv(VectorEnv):
         at = np.ascontiguousarray(a.T)
         self._carry, host = call(self._small, self._rows, self._episodes, self._carry, at)
         self._steps += 1
-        host = _fetch(host)  # (H, N): rows are contiguous per quantity
+        host = _fetch(host)  # (H, N), read-only: rows are contiguous per quantity
         lay = self._single.host
         same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
         if not same_step and mask.any():
@@ -336,20 +336,22 @@ class FlexPPMVectorEnv(VectorEnv):
             # reset's info) instead of the step they took from their ended state.
             reset = self._reset_masked(mask, np.full(n, -1, np.int32))
             host = np.where(mask, reset, host)
+        else:
+            host = host.copy()  # one copy: reward and the info arrays are views of its rows
         terminated = host[lay.terminated] > 0
         truncated = host[lay.truncated] > 0
         done = terminated | truncated
         obs = np.ascontiguousarray(host[lay.obs].T, dtype=np.float32)
         scalars = host[lay.scalars]
-        reward = host[lay.reward].copy()
-        ones = np.ones(n, bool)
+        reward = host[lay.reward]
+        ones = self._all
         info: dict[str, Any] = {}
         for j, name in enumerate(("t", "since_stop", "cost", "vib_energy", "w_patch_max")):
-            info[name] = scalars[j].copy()
+            info[name] = scalars[j]
             info["_" + name] = ones
-        info["w_probe"] = np.ascontiguousarray(host[lay.w_probe].T)
+        info["w_probe"] = host[lay.w_probe].T  # (N, L) and (N, n_act): transposed views
         info["_w_probe"] = ones
-        info["v_act"] = np.ascontiguousarray(host[lay.v_act].T)
+        info["v_act"] = host[lay.v_act].T
         info["_v_act"] = ones
         if terminated.any():
             reasons = np.full(n, None, dtype=object)
