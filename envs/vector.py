@@ -23,7 +23,6 @@ actions produce the same data (up to round-off of the vectorised arithmetic).
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
@@ -42,13 +41,14 @@ from envs.flex_ppm import FlexPPMEnv, Program, _host, _reason, _split, jax_key, 
 __all__ = ["FlexPPMVectorEnv", "VectorProgram"]
 
 # How long the host polls a step's result before it blocks on it (s). XLA:CPU runs a
-# step of many environments on a worker thread; a host thread that blocks is then woken
-# by that worker, which on a virtual machine (a cross-vCPU wake-up) costs tens of µs,
-# as much as a third of a 256-environment step on a 2-core VM (measured: a float64
-# step 190 µs blocking, 114 µs polling; on one core the two are equal). The bound
-# keeps a slow step (thousands of environments) from spinning a core for long.
+# step of many environments on a worker thread; a host thread that blocks on the result
+# is then woken by that worker, which on a virtual machine (a cross-vCPU wake-up) costs
+# tens of µs, as much as a third of a 256-environment step. Measured on a 2-core VM,
+# float64, 256 environments: 0.6–1.0e6 steps/s blocking, 1.1–1.35e6 polling (polling
+# with sched_yield in the loop: 0.8–1.3e6). On one core the poll costs nothing: the
+# woken worker preempts it. The bound keeps a long step (thousands of environments, a
+# loaded machine) from spinning a core for long.
 POLL_S = 2e-3
-_yield = getattr(os, "sched_yield", lambda: None)  # lets the worker run on a busy core
 
 
 def _fetch(array: jax.Array) -> np.ndarray:
@@ -56,7 +56,7 @@ def _fetch(array: jax.Array) -> np.ndarray:
     if not array.is_ready():
         deadline = time.perf_counter() + POLL_S
         while not array.is_ready() and time.perf_counter() < deadline:
-            _yield()
+            pass
     return np.asarray(array)
 
 

@@ -126,3 +126,32 @@ def test_vector_bad_arguments_raise():
     venv.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         venv.step(np.zeros((3, 9), np.float32))
+
+
+def test_polled_and_blocking_fetch_give_the_same_steps(monkeypatch):
+    """The host's wait for a step (a bounded poll, then a blocking read) changes when the
+    result is read, not what: a run that never polls (POLL_S = 0) is bit-identical, info
+    arrays included, and those are writable copies, not views of the device buffer."""
+    import envs.vector as vector
+
+    def run():
+        venv = FlexPPMVectorEnv(N, **KWARGS)
+        venv.reset(seed=7)
+        rng = np.random.default_rng(0)
+        out = []
+        for _ in range(12):
+            obs, reward, terminated, truncated, info = venv.step(
+                rng.uniform(-1, 1, venv.action_space.shape).astype(np.float32)
+            )
+            out.append((obs.copy(), reward.copy(), terminated, truncated, info["v_act"].copy()))
+        info["cost"][0] = -1.0  # writable (the host result was copied once)
+        obs[0, 0] = 0.0
+        venv.close()
+        return out
+
+    polled = run()
+    monkeypatch.setattr(vector, "POLL_S", 0.0)
+    blocking = run()
+    for a, b in zip(polled, blocking, strict=True):
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x, y)
