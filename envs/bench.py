@@ -1,6 +1,6 @@
 """Benchmark keys of the Gymnasium environments (issue 5), for `flexjax.bench`.
 
-`bench_keys()` measures, in this process and in JAX's current dtype:
+`bench_keys()` measures, in JAX's current dtype:
 
 - `env_step_us`: one `env.step` of `gymnasium.make("flexjax/FlexPPM-v0")` (all wrappers
   that `make` adds), a fixed action, resets excluded from the timed steps;
@@ -8,28 +8,40 @@
 - `env_step_ratio_vs_pendulum`: their ratio (issue target ≤ 2);
 - `vector_env_steps_per_s`: environment steps per second of
   `gymnasium.make_vec(..., num_envs=256, vectorization_mode="vector_entry_point")`
-  (issue target ≥ 1e6);
+  (issue target ≥ 1e6), the median over `VECTOR_PROCESSES` fresh Python processes
+  (one in quick mode), each process's figure in `vector_env_steps_per_s_runs`;
 - `env_dtype`: the plant's float type these were measured in (JAX's default float:
   "float32", or "float64" where x64 is enabled; observations and actions are float32
   either way).
 
 The machine may be shared: each timing is the best (minimum) mean over many short
 windows, and the two single-env loops alternate window by window, so that a burst of
-load elsewhere slows both sides of the ratio rather than one. Gymnasium is imported
+load elsewhere slows both sides of the ratio rather than one. The vector figure varies more
+between processes than between windows of one process: on the 2-core development VM
+(float64) two measurements in one process gave 0.88 and 0.83e6, in another 1.33 and
+1.35e6, and processes ranged over 0.83–1.35e6, whether or not the plant benchmark had
+run before in the same process (three pairs); the cause was not found (thread
+placement, most likely). Hence the median over fresh processes. Gymnasium is imported
 lazily: without it, `bench_keys` raises ImportError, which the caller reports as
 skipped.
 """
 
 from __future__ import annotations
 
+import os
+import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["bench_keys", "VECTOR_ENVS"]
+__all__ = ["bench_keys", "VECTOR_ENVS", "VECTOR_PROCESSES"]
 
 VECTOR_ENVS = 256
+VECTOR_PROCESSES = 3
 
 
 class _Loop:
@@ -76,6 +88,44 @@ def _vector_steps_per_s(venv: Any, window: int, rounds: int) -> float:
     return venv.num_envs / best
 
 
+def vector_steps_per_s(num_envs: int, window: int, rounds: int) -> float:
+    """`_vector_steps_per_s` of a fresh `make_vec` of `num_envs` environments."""
+    import gymnasium
+
+    import envs  # noqa: F401  (registers the ids)
+
+    venv = gymnasium.make_vec(
+        "flexjax/FlexPPM-v0", num_envs=num_envs, vectorization_mode="vector_entry_point"
+    )
+    try:
+        return _vector_steps_per_s(venv, window, rounds)
+    finally:
+        venv.close()
+
+
+def _vector_in_process(num_envs: int, window: int, rounds: int) -> float:
+    """`vector_steps_per_s` in a fresh Python process of this one's dtype."""
+    import jax
+
+    code = (
+        f"import jax; jax.config.update('jax_enable_x64', {bool(jax.config.jax_enable_x64)})\n"
+        "from envs.bench import vector_steps_per_s\n"
+        f"print(vector_steps_per_s({num_envs}, {window}, {rounds}))"
+    )
+    root = str(Path(__file__).resolve().parent.parent)
+    path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=False,
+        env=dict(os.environ, PYTHONPATH=path),
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"vector env benchmark process failed: {out.stderr[-2000:]}")
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def bench_keys(quick: bool = False) -> dict:
     """The benchmark keys (see the module docstring)."""
     import gymnasium
@@ -93,16 +143,17 @@ def bench_keys(quick: bool = False) -> dict:
     env_us, pendulum_us = _step_us(loops, window, rounds)
     env.close()
     pendulum.close()
-    venv = gymnasium.make_vec(
-        "flexjax/FlexPPM-v0", num_envs=VECTOR_ENVS, vectorization_mode="vector_entry_point"
-    )
-    vector = _vector_steps_per_s(venv, 5 if quick else 20, 4 if quick else 30)
-    venv.close()
+    window, rounds = (5, 4) if quick else (20, 30)
+    runs = [
+        _vector_in_process(VECTOR_ENVS, window, rounds)
+        for _ in range(1 if quick else VECTOR_PROCESSES)
+    ]
     return {
         "env_step_us": env_us,
         "pendulum_step_us": pendulum_us,
         "env_step_ratio_vs_pendulum": env_us / pendulum_us,
-        "vector_env_steps_per_s": vector,
+        "vector_env_steps_per_s": statistics.median(runs),
+        "vector_env_steps_per_s_runs": runs,
         "vector_env_num_envs": VECTOR_ENVS,
         "env_dtype": str(jnp.result_type(float)),
     }
