@@ -34,6 +34,7 @@ PROVIDERS = ("train.tune", "envs.bench")
 DEFAULT_BATCHES = (256, 512, 1024, 2048)
 SHARDED_BATCHES = (256, 1024, 2048, 4096)
 SPEEDUP_BATCHES = (256, 1024)
+SPEEDUP_REPEATS = 5  # interleaved single/sharded timings per speedup batch; median reported
 
 
 def _log(*args) -> None:
@@ -141,6 +142,32 @@ def measure_sharded(devices: int, batches) -> dict:
     return {part: {int(k): v for k, v in rows.items()} for part, rows in report.items()}
 
 
+def measure_speedups(devices: int, batches, repeats: int) -> dict:
+    """Run time on one device over run time on `devices` (rollout_batch with a mesh), at
+    each batch, `repeats` times: the two timed alternately, so that load elsewhere on
+    the machine slows both sides of a ratio rather than one. Returns {batch: [ratio,
+    ...]}; the caller reports the median."""
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    _, constants, drive, gains = workload()
+    mesh = Mesh(np.array(jax.devices()[:devices]), ("batch",))
+    one = jax.jit(_forward_fn(constants, drive, gains, None))
+    many = jax.jit(_forward_fn(constants, drive, gains, mesh))
+    ratios = {}
+    for batch in batches:
+        state0 = initial_states(constants, batch)
+        state_sharded = jax.device_put(state0, NamedSharding(mesh, P("batch")))
+        one_c, many_c = one.lower(state0).compile(), many.lower(state_sharded).compile()
+        ratios[batch] = []
+        for _ in range(repeats):
+            single_s = _best_time(one_c, state0, repeats=2)
+            sharded_s = _best_time(many_c, state_sharded, repeats=2)
+            ratios[batch].append(single_s / sharded_s)
+        _log(f"  speedup at batch {batch}: " + ", ".join(f"{r:.2f}" for r in ratios[batch]))
+    return ratios
+
+
 def measure_numpy(batch: int, n_steps: int = 200) -> float:
     from flexjax.reference import ReferencePlant, rigid_force_table
     from flexjax.trajectories import PaperCircle
@@ -242,7 +269,7 @@ def run(quick: bool = False) -> dict:
     if devices > 1:
         _log(f"JAX plant, {devices} host devices (subprocess):")
         worker = measure_sharded(devices, (256, 1024, 2048) if quick else SHARDED_BATCHES)
-        sharded, single_same = worker["sharded"], worker["single"]
+        sharded = worker["sharded"]
         best = max(sharded, key=lambda b: sharded[b]["steps_per_s"])
         if sharded[best]["steps_per_s"] > report["plant_steps_per_s"]:
             report["plant_steps_per_s"], report["batch_size"] = sharded[best]["steps_per_s"], best
@@ -251,10 +278,10 @@ def run(quick: bool = False) -> dict:
                 f"(shard_map; --xla_force_host_platform_device_count={devices})"
             )
         report["batch_scan_sharded"] = {str(b): r["steps_per_s"] for b, r in sharded.items()}
-        for batch, row in single_same.items():
+        for batch, ratios in worker["speedups"].items():
             suffix = "" if batch == 1024 else f"_batch{batch}"
-            speedup = row["run_s"] / sharded[batch]["run_s"]
-            report[f"sharded_speedup_{devices}dev{suffix}"] = speedup
+            report[f"sharded_speedup_{devices}dev{suffix}"] = float(np.median(ratios))
+            report[f"sharded_speedup_{devices}dev{suffix}_runs"] = ratios
     _log("NumPy RK4 ...")
     report["numpy_rk4_steps_per_s"] = measure_numpy(
         report["batch_size"], n_steps=50 if quick else 200
@@ -310,8 +337,9 @@ def main(argv: list[str] | None = None) -> None:
         batches = tuple(int(b) for b in args.batches.split(","))
         sharded = measure_plant(batches, devices=args.worker_devices)
         # One device of the same process, for the speedup at equal batch (issue 8).
-        single = measure_plant(tuple(b for b in SPEEDUP_BATCHES if b in batches), devices=1)
-        print(json.dumps({"sharded": sharded, "single": single}))
+        speedup_batches = tuple(b for b in SPEEDUP_BATCHES if b in batches)
+        speedups = measure_speedups(args.worker_devices, speedup_batches, SPEEDUP_REPEATS)
+        print(json.dumps({"sharded": sharded, "speedups": speedups}))
         return
     report = run(quick=args.quick)
     print(
