@@ -65,7 +65,7 @@ class Packer:
                 parts += [(x >> 16).astype(dtype), (x & 0xFFFF).astype(dtype)]
             else:
                 parts.append(x.astype(dtype))
-        return jnp.concatenate(parts)
+        return jnp.concatenate(_merge_single_rows(parts))
 
     def unpack_batched(self, flat: Array) -> Any:
         """The N pytrees of `pack_batched` (leaves (..., N)) stored in `flat[:size]`."""
@@ -87,6 +87,37 @@ class Packer:
                 x = flat[offset : offset + size].astype(dtype)
             leaves.append(x.reshape(*shape, *trailing))
         return jax.tree.unflatten(self.treedef, leaves)
+
+
+def _merge_single_rows(parts: list[Array]) -> list[Array]:
+    """`parts` (rows, N) with each run of one-row parts written as one block, by selects.
+
+    XLA:CPU fuses a concatenate only up to 8 operands; a larger one (the host vector's
+    seven scalars, reward and flags) materialises every operand as a kernel of its own,
+    and a computation of more than 8 kernels runs through the thread pool (see
+    `envs.flex_ppm.Program._step_fn`). Selects are elementwise: they fuse."""
+    merged: list[Array] = []
+    run: list[Array] = []
+
+    def close() -> None:
+        if len(run) == 1:
+            merged.append(run[0])
+        elif run:
+            index = jnp.arange(len(run))[:, None]
+            block = jnp.broadcast_to(run[-1], (len(run), run[-1].shape[-1]))
+            for j in range(len(run) - 2, -1, -1):
+                block = jnp.where(index == j, run[j], block)
+            merged.append(block)
+        run.clear()
+
+    for part in parts:
+        if part.shape[0] == 1:
+            run.append(part)
+        else:
+            close()
+            merged.append(part)
+    close()
+    return merged
 
 
 def structure_key(*trees: Any) -> Hashable:
