@@ -697,13 +697,13 @@ def step_batch_loaded(
     """`step_batch` of the (keys, states, params, rows) that `load()` returns.
 
     `load` is called inside the loop over the plant steps and again for the step's end,
-    so that a caller holding packed arrays can unpack them there: XLA then fuses the
-    slicing into the loop's kernels instead of materialising every field as a kernel of
-    its own before the loop (on XLA:CPU a computation of more than 8 kernels runs as a
-    dependency graph over the thread pool, tens of µs of hand-offs per step; see
-    `envs.flex_ppm.Program._step_fn`). Each plant step reads its row's forcing at its
-    own index, and the held voltages are recomputed in the loop (45 products per
-    environment) for the same reason.
+    so that a caller holding packed arrays can unpack them there: plain slices of the
+    packed arrays then fuse into the kernels that read them instead of being
+    materialised as kernels of their own before the loop (on XLA:CPU a computation of
+    more than 8 kernels runs as a dependency graph over the thread pool, tens of µs of
+    hand-offs per step; see `envs.flex_ppm.Program._step_fn`). Each plant step reads its
+    row's forcing at its own index. Loop-invariant arithmetic on the fields (the held
+    voltages, derived constants) XLA still hoists out of the loop, each a kernel.
     """
     last = -1
     keys, states, params, rows = load()
