@@ -184,6 +184,10 @@ class FlexPPMVectorEnv(VectorEnv):
     `max_episode_steps` (passed by `gymnasium.make_vec` from the registration) truncates
     episodes earlier than the scenario's end when it is smaller (with a warning, since it
     usually means a configuration whose episode is longer than the registered default).
+
+    A step's reward and info arrays are views of one fresh array per step (writable;
+    `w_probe` and `v_act` are transposed views), and the masks of the keys every step
+    reports (`_t`, `_cost`, …) are one shared read-only array: copy a mask to change it.
     """
 
     metadata = {
