@@ -485,6 +485,23 @@ def _voltages(state: EnvState, action: Array, params: EnvParams) -> tuple[Array,
     return v_cmd, v_act, force_per_mass, ~jnp.all(jnp.isfinite(action))
 
 
+def _voltages_batched(plant: EpisodePlant, actions: Array, params: EnvParams) -> tuple:
+    """`_voltages` of N environments, batch axis last: actions (L, m, N), `plant` one for
+    all or per environment (leaves (..., N)); the same arithmetic in the same order,
+    written elementwise over N (a vmap of `_voltages` computes it batch-first and
+    transposes, several kernels of their own before the loop)."""
+    c = params.constants
+    x = actions.astype(c.omega.dtype)
+    v_cmd = jnp.clip(x, -1.0, 1.0) * params.action_scale
+    v_act = jnp.clip(v_cmd, -c.v_saturation, c.v_saturation)
+    lam = plant.actuator_constant  # (L,) or (L, N)
+    lam = lam[:, None] if lam.ndim == 1 else lam
+    patches = c.actuator_matrix.shape[1]
+    force = sum(c.actuator_matrix[:, j, :, None] * v_act[:, j, None, :] for j in range(patches))
+    force_per_mass = lam[:, None, :] * force / c.modal_mass[..., None]
+    return v_cmd, v_act, force_per_mass, ~jnp.all(jnp.isfinite(x), axis=(0, 1))
+
+
 def _forcing(
     state: EnvState, params: EnvParams, rows: Array, substep: Array | None
 ) -> tuple[Array, Array, Array]:
@@ -727,8 +744,7 @@ def step_batch_loaded(
         )
 
     def voltages(states, params):
-        rest = states.replace(plant=None)
-        return batched(_voltages, last, None)(rest, states.plant, actions, params)
+        return _voltages_batched(states.plant, actions, params)
 
     def cost_of(state, v_cmd, v_act, s, since, j, params):
         """One environment's cost and ∫ energy of plant step j from state s."""

@@ -118,3 +118,31 @@ def test_randomised_plants_differ_and_stay_near_nominal():
     rb = step(jax.random.PRNGKey(0), b, action, flat)
     # On-the-fly forcing (randomised path) = precomputed rigid_drive (nominal path).
     np.testing.assert_allclose(rb[1].plant_state.q, ra[1].plant_state.q, rtol=1e-12, atol=1e-20)
+
+
+@pytest.mark.parametrize("randomize", [None, {"actuator_gain": 0.1, "frequency": 0.05}])
+def test_batch_last_voltages_equal_the_vmapped_single_env_voltages(randomize):
+    """`_voltages_batched` (the vector step's held voltages, elementwise over N) gives
+    what `_voltages` gives environment by environment, saturation and non-finite flags
+    included, for one shared plant and for per-environment randomised actuators."""
+    params, _ = F.EnvConfig(**SHORT, randomize=randomize).build()
+    n = 6
+    keys = jax.random.split(jax.random.PRNGKey(3), n)
+    _, states = jax.vmap(F.reset, in_axes=(0, None))(keys, params)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-3, 3, (n, params.n_actions)).astype(np.float32)  # some clip
+    actions[2, 1] = np.nan
+    ref = jax.vmap(F._voltages, in_axes=(0, 0, None))(states, jnp.asarray(actions), params)
+    n_links, m = params.constants.sensor_matrix.shape[:2]
+    batch_last = jnp.asarray(actions.T.reshape(n_links, m, n))
+    plant = jax.tree.map(lambda x: jnp.moveaxis(x, 0, -1), states.plant)
+    if randomize is None:
+        plant = jax.tree.map(lambda x: x[..., 0], plant)  # one plant for all
+    else:
+        assert np.ptp(np.asarray(plant.actuator_constant)) > 0  # per-environment λ_a
+    out = F._voltages_batched(plant, batch_last, params)
+    np.testing.assert_array_equal(np.moveaxis(np.asarray(out[3]), -1, 0), np.asarray(ref[3]))
+    assert bool(ref[3][2]) and int(np.sum(np.asarray(ref[3]))) == 1
+    for got, want in zip(out[:3], ref[:3], strict=True):
+        got = np.moveaxis(np.asarray(got), -1, 0)
+        np.testing.assert_allclose(got, np.asarray(want), rtol=1e-13, atol=1e-300)
