@@ -28,12 +28,8 @@ skipped.
 
 from __future__ import annotations
 
-import os
 import statistics
-import subprocess
-import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -107,23 +103,14 @@ def _vector_in_process(num_envs: int, window: int, rounds: int) -> float:
     """`vector_steps_per_s` in a fresh Python process of this one's dtype."""
     import jax
 
+    from flexjax.bench import fresh_python
+
     code = (
         f"import jax; jax.config.update('jax_enable_x64', {bool(jax.config.jax_enable_x64)})\n"
         "from envs.bench import vector_steps_per_s\n"
         f"print(vector_steps_per_s({num_envs}, {window}, {rounds}))"
     )
-    root = str(Path(__file__).resolve().parent.parent)
-    path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        check=False,
-        env=dict(os.environ, PYTHONPATH=path),
-    )
-    if out.returncode != 0:
-        raise RuntimeError(f"vector env benchmark process failed: {out.stderr[-2000:]}")
-    return float(out.stdout.strip().splitlines()[-1])
+    return float(fresh_python(code, "vector env benchmark process"))
 
 
 def bench_keys(quick: bool = False) -> dict:

@@ -21,6 +21,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +40,24 @@ SPEEDUP_REPEATS = 5  # interleaved single/sharded timings per speedup batch; med
 
 def _log(*args) -> None:
     print(*args, file=sys.stderr, flush=True)
+
+
+def fresh_python(code: str, what: str) -> str:
+    """The last line that `python -c code` prints, run in a fresh interpreter with this
+    checkout first on PYTHONPATH (a measurement that must not share this process's
+    state); a RuntimeError naming `what`, with the end of its stderr, if it fails."""
+    root = str(Path(__file__).resolve().parent.parent)
+    path = os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=False,
+        env=dict(os.environ, PYTHONPATH=path),
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"{what} failed ({out.returncode}): {out.stderr[-2000:]}")
+    return out.stdout.strip().splitlines()[-1]
 
 
 def _best_time(fn, *args, repeats: int = 3) -> float:

@@ -48,7 +48,6 @@ import dataclasses
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -804,16 +803,9 @@ def _peak_rss_subprocess(horizon_s: float, batch: int, checkpoint_every) -> floa
         "hwm = re.search(r'VmHWM:\\s+(\\d+) kB', status)\n"
         "print(int(hwm.group(1)) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
     )
-    root = str(Path(__file__).resolve().parent.parent)
-    env = dict(
-        os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=False, env=env
-    )
-    if out.returncode != 0:
-        raise RuntimeError(f"memory subprocess failed ({out.returncode}): {out.stderr[-2000:]}")
-    return float(out.stdout.strip().splitlines()[-1])
+    from flexjax.bench import fresh_python
+
+    return float(fresh_python(code, "memory subprocess"))
 
 
 if __name__ == "__main__":
