@@ -37,6 +37,17 @@ def _singles(n_steps, actions, seed, kwargs=KWARGS):
     return out
 
 
+def _assert_matches_singles(rows, singles):
+    """Vector rows (obs, reward, terminated, truncated) per step equal the single envs'
+    (`_singles`), through exactly two autoresets."""
+    for i in range(N):
+        for n, (v, s) in enumerate(zip(rows, singles[i], strict=True)):
+            np.testing.assert_allclose(v[0][i], s[0], rtol=1e-5, atol=1e-6, err_msg=f"obs {n}")
+            np.testing.assert_allclose(v[1][i], s[1], rtol=1e-9, atol=1e-15, err_msg=f"reward {n}")
+            assert (bool(v[2][i]), bool(v[3][i])) == (s[2], s[3]), n
+    assert sum(bool(r[3].any()) for r in rows) == 2
+
+
 def test_vector_env_equals_single_envs_through_autoresets():
     rng = np.random.default_rng(0)
     n_steps = 70  # two autoresets of the 30-step episode
@@ -51,12 +62,7 @@ def test_vector_env_equals_single_envs_through_autoresets():
         rows.append((obs, reward, terminated, truncated))
     venv.close()
     singles = _singles(n_steps, actions, seed=11)
-    for i in range(N):
-        for n, (v, s) in enumerate(zip(rows, singles[i], strict=True)):
-            np.testing.assert_allclose(v[0][i], s[0], rtol=1e-5, atol=1e-6, err_msg=f"obs {n}")
-            np.testing.assert_allclose(v[1][i], s[1], rtol=1e-9, atol=1e-15, err_msg=f"reward {n}")
-            assert (bool(v[2][i]), bool(v[3][i])) == (s[2], s[3]), n
-    assert sum(bool(r[3].any()) for r in rows) == 2
+    _assert_matches_singles(rows, singles)
 
 
 def test_vector_env_in_different_scenarios_equals_single_envs():
@@ -78,12 +84,7 @@ def test_vector_env_in_different_scenarios_equals_single_envs():
         obs, reward, terminated, truncated, _ = venv.step(actions[n])
         rows.append((obs, reward, terminated, truncated))
     singles = _singles(n_steps, actions, seed=5, kwargs=kwargs)
-    for i in range(N):
-        for n, (v, s) in enumerate(zip(rows, singles[i], strict=True)):
-            np.testing.assert_allclose(v[0][i], s[0], rtol=1e-5, atol=1e-6, err_msg=f"obs {n}")
-            np.testing.assert_allclose(v[1][i], s[1], rtol=1e-9, atol=1e-15, err_msg=f"reward {n}")
-            assert (bool(v[2][i]), bool(v[3][i])) == (s[2], s[3]), n
-    assert sum(bool(r[3].any()) for r in rows) == 2
+    _assert_matches_singles(rows, singles)
 
 
 def test_same_step_autoreset_reports_final_observation():
