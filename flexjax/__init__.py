@@ -5,33 +5,45 @@ The library never changes JAX's global configuration: enable float64 yourself wi
 """
 
 from flexjax.constants import ModelConstants, model_constants
-from flexjax.drive import Drive, Scenario, make_scenario, rigid_drive
+from flexjax.drive import Drive, SampledMotion, rigid_drive, sample_motion
 from flexjax.kinematics import UnreachableError
+from flexjax.loop import Controller, LoopState, Measurement, Sample, SensorNoise, control_step
+from flexjax.objective import ObjectiveWeights
 from flexjax.params import Geometry, LinkParams, ModalParams, PatchParams, PlantParams, preset
-from flexjax.plant import PlantState
+from flexjax.plant import Plant, PlantState
+from flexjax.randomize import PlantSpread
 from flexjax.rollout import rollout, rollout_batch
 from flexjax.trajectories import PaperCircle, PointToPoint, RandomSmooth
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
+    "Controller",
     "Drive",
     "Geometry",
     "LinkParams",
+    "LoopState",
+    "Measurement",
     "ModalParams",
     "ModelConstants",
+    "ObjectiveWeights",
     "PaperCircle",
     "PatchParams",
+    "Plant",
     "PlantParams",
+    "PlantSpread",
     "PlantState",
     "PointToPoint",
     "RandomSmooth",
-    "Scenario",
+    "Sample",
+    "SampledMotion",
+    "SensorNoise",
     "UnreachableError",
-    "make_scenario",
+    "control_step",
     "model_constants",
     "preset",
     "rigid_drive",
     "rollout",
     "rollout_batch",
+    "sample_motion",
 ]

@@ -74,13 +74,13 @@ def workload(horizon_s: float = HORIZON_S):
     from flexjax.constants import model_constants
     from flexjax.control.emc import emc_gains
     from flexjax.control.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
-    from flexjax.drive import make_scenario, rigid_drive
+    from flexjax.drive import rigid_drive, sample_motion
     from flexjax.params import PlantParams
     from flexjax.trajectories import PaperCircle
 
     params = PlantParams()
     constants = model_constants(params)
-    scenario = make_scenario(PaperCircle(rest=0.0), params.geometry, params.dt, params.substeps)
+    scenario = sample_motion(PaperCircle(rest=0.0), params.geometry, params.dt, params.substeps)
     drive = rigid_drive(scenario, constants)
     n_steps = int(round(horizon_s / params.dt))
     drive = jax.tree.map(lambda x: x[:n_steps], drive)

@@ -43,8 +43,11 @@ class ModelConstants:
     actuator_matrix: Array  # (3, m, r) A_a (actuator patch ends)
     sensor_constant: Array  # (3,) λ_s, V/rad
     actuator_constant: Array  # (3,) λ_a, N·m/V
+    sensor_gain: Array  # (3, m) per-patch factor on λ_s (1 nominal)
+    actuator_gain: Array  # (3, m) per-patch factor on λ_a (1 nominal)
     patch_shapes: Array  # (3, m, r) Y_j at the patch centres
-    probe_shapes: Array  # (3, r) Y_j at 3L/4, where the metrics read deflection
+    tip_shapes: Array  # (3, r) Y_j(L), the platform joint, where every mode is non-zero
+    probe_shapes: Array  # (3, r) Y_j at 3L/4, the paper's probe (reproduction only)
     guide_angle: Array  # (3,) α_i, rad
     v_saturation: Array  # () amplifier limit, V
     dt: float = static_field()
@@ -73,6 +76,7 @@ def model_constants(params: PlantParams, dtype=None) -> ModelConstants:
     a_a = patch_matrix(theta, patches.centers, patches.actuator_length, link)
     patch_shapes = shape(theta, np.asarray(patches.centers), link)
     probe = shape(theta, np.array([0.75 * link.length]), link)[0]
+    tip = shape(theta, np.array([link.length]), link)[0]
 
     def per_link(x: np.ndarray) -> np.ndarray:
         return np.broadcast_to(x, (N_LINKS, *np.shape(x)))
@@ -90,7 +94,10 @@ def model_constants(params: PlantParams, dtype=None) -> ModelConstants:
         actuator_matrix=arr(per_link(a_a)),
         sensor_constant=arr(per_link(patches.sensor_constant)),
         actuator_constant=arr(per_link(patches.actuator_constant)),
+        sensor_gain=arr(per_link(np.asarray(patches.sensor_gains))),
+        actuator_gain=arr(per_link(np.asarray(patches.actuator_gains))),
         patch_shapes=arr(per_link(patch_shapes)),
+        tip_shapes=arr(per_link(tip)),
         probe_shapes=arr(per_link(probe)),
         guide_angle=arr(params.geometry.guide_angles),
         v_saturation=arr(params.v_saturation),

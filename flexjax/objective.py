@@ -1,21 +1,23 @@
 """The differentiable closed-loop cost, shared by gradient tuning and the RL reward.
 
-Per control sample the cost rate (1/s, dimensionless otherwise) is
+The cost rate (1/s) at one instant is
 
     c = vibration · (motion if moving else residual · (1 + settling · (t − t_stop) / τ_s))
       + effort · mean((V_a / V_ref)²)
       + saturation · mean(relu(|V_cmd| − V_sat)² / V_ref²)
 
-with vibration = mean over patches of (w / w_ref)² ("deflection", the default) or
-Σ_modes (ω² q² + q̇²) / E_ref ("energy"). The loss of a rollout is ∫ c dt ≈ Σ c T_c.
+with vibration = mean over the three links' patch centres and tips of (w / w_ref)²
+("deflection", the default; MODEL.md §7: what is minimised is what the tip metrics
+report) or Σ_modes (ω² q² + q̇²) / E_ref ("energy"). The loss of a run is ∫ c dt, summed
+on the plant grid: c at the start of every plant step times dt (`flexjax.loop`), by the
+rollout and the environment alike. `loss_vib` is the loss with the effort and
+saturation weights 0 (`ObjectiveWeights.vibration_only`).
 
 The settling term is a smooth stand-in for the settling time, which is piecewise
 constant: residual vibration counts more the later it persists. The saturation penalty
 acts on the command before the amplifier clips it, so its gradient survives where the
-clipped voltage's gradient is zero. Default scales: w_ref = 0.01 mm (the RMS patch
-deflection of the uncontrolled paper circle is about 0.012 mm, so its vibration term
-integrates to about 1.8), V_ref = 10 V with effort weight 0.1 (effort matters once the
-RMS voltage reaches several volts; paper EMC uses 0.26 V RMS), τ_s = 0.1 s.
+clipped voltage's gradient is zero. Default scales: w_ref = 0.01 mm, V_ref = 10 V with
+effort weight 0.1, τ_s = 0.1 s.
 """
 
 from __future__ import annotations
@@ -28,10 +30,9 @@ import jax.numpy as jnp
 from jax import Array
 
 from flexjax.constants import ModelConstants
-from flexjax.plant import modal_energy, patch_deflection
-from flexjax.rollout import Sample
+from flexjax.plant import PlantState, modal_energy, patch_deflection, tip_deflection
 
-__all__ = ["ObjectiveWeights", "sample_cost", "CostRecord"]
+__all__ = ["ObjectiveWeights", "cost_rate", "vibration_rate", "phase_weight"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,36 +62,53 @@ class ObjectiveWeights:
         if self.vibration not in ("deflection", "energy"):
             raise ValueError(f"vibration must be 'deflection' or 'energy', got {self.vibration!r}")
 
-
-def vibration_rate(weights: ObjectiveWeights, constants: ModelConstants, sample: Sample) -> Array:
-    """The vibration measure of one sample (dimensionless)."""
-    if weights.vibration == "deflection":
-        w = patch_deflection(constants, sample.state.q)
-        return jnp.mean((w / weights.deflection_ref_m) ** 2)
-    return jnp.sum(modal_energy(constants, sample.state)) / weights.energy_ref
+    def vibration_only(self) -> ObjectiveWeights:
+        """These weights with effort and saturation 0: the cost of `loss_vib`."""
+        return dataclasses.replace(self, effort=0.0, saturation=0.0)
 
 
-def sample_cost(weights: ObjectiveWeights, constants: ModelConstants, sample: Sample) -> Array:
-    """Cost of one control sample: the cost rate times the control period."""
-    since = sample.since_stop
-    residual = since >= 0
-    late = jnp.where(residual, since, 0.0) / weights.settling_time_s
-    phase = jnp.where(residual, weights.residual * (1 + weights.settling * late), weights.motion)
-    vibration = phase * vibration_rate(weights, constants, sample)
-    volts = sample.v_act / weights.voltage_ref_v
-    effort = weights.effort * jnp.mean(volts**2)
-    excess = jax.nn.relu(jnp.abs(sample.v_cmd) - constants.v_saturation) / weights.voltage_ref_v
+def vibration_rate(
+    weights: ObjectiveWeights, constants: ModelConstants, q: Array, q_dot: Array
+) -> Array:
+    """The vibration measure (dimensionless) of modal coordinates q, q̇ (3, r)."""
+    if weights.vibration == "energy":
+        energy = modal_energy(constants, PlantState(q=q, q_dot=q_dot))
+        return jnp.sum(energy) / weights.energy_ref
+    patch = patch_deflection(constants, q)  # (3, m)
+    tip = tip_deflection(constants, q)  # (3,)
+    points = patch.size + tip.size
+    total = jnp.sum(patch**2) + jnp.sum(tip**2)
+    return total / (points * weights.deflection_ref_m**2)
+
+
+def phase_weight(weights: ObjectiveWeights, since_stop: Array) -> Array:
+    """The vibration term's weight at `since_stop` (s; < 0 while the platform moves)."""
+    residual = since_stop >= 0
+    late = jnp.where(residual, since_stop, 0.0) / weights.settling_time_s
+    return jnp.where(residual, weights.residual * (1 + weights.settling * late), weights.motion)
+
+
+def cost_rate(
+    weights: ObjectiveWeights,
+    constants: ModelConstants,
+    q: Array,
+    q_dot: Array,
+    v_cmd: Array,
+    v_act: Array,
+    since_stop: Array,
+) -> Array:
+    """The cost rate c (1/s) of the module docstring.
+
+    Args:
+        q, q_dot: (3, r) modal coordinates and velocities.
+        v_cmd: (3, m) commanded voltages (before the amplifier clips them).
+        v_act: (3, m) applied voltages.
+        since_stop: () time since the end of the motion, s (< 0 while moving).
+
+    Returns a scalar; multiply by the time it holds for (the plant step dt).
+    """
+    vibration = phase_weight(weights, since_stop) * vibration_rate(weights, constants, q, q_dot)
+    effort = weights.effort * jnp.mean((v_act / weights.voltage_ref_v) ** 2)
+    excess = jax.nn.relu(jnp.abs(v_cmd) - constants.v_saturation) / weights.voltage_ref_v
     saturation = weights.saturation * jnp.mean(excess**2)
-    period = constants.dt * constants.substeps
-    return (vibration + effort + saturation) * period
-
-
-@dataclasses.dataclass(frozen=True)
-class CostRecord:
-    """A rollout `record` function that keeps the cost of every sample: sum the recorded
-    (N_c,) array for the loss. Hashable, so it can be a static argument of `jit`."""
-
-    weights: ObjectiveWeights = ObjectiveWeights()
-
-    def __call__(self, constants: ModelConstants, sample: Sample) -> Array:
-        return sample_cost(self.weights, constants, sample)
+    return vibration + effort + saturation

@@ -113,7 +113,9 @@ class PatchParams:
     """PZT sensor/actuator pairs of one link (MODEL.md §5).
 
     Sensors sit on one face and actuators on the other, so a sensor may lie over an
-    actuator, but patches of one face may not overlap each other.
+    actuator, but patches of one face may not overlap each other. `sensor_gains` and
+    `actuator_gains` scale λ_s and λ_a patch by patch (a patch's bonding and poling
+    differ from its datasheet; the plant spread of `flexjax.randomize` draws them).
     """
 
     centers: tuple[float, ...] = (0.05, 0.10, 0.15)
@@ -125,9 +127,24 @@ class PatchParams:
     d31: float = -180e-12
     relative_permittivity: float = 1700.0
     beam_thickness: float = 0.002
+    sensor_gains: tuple[float, ...] | None = None  # per patch, × λ_s; None: all 1
+    actuator_gains: tuple[float, ...] | None = None  # per patch, × λ_a; None: all 1
 
     def __post_init__(self) -> None:
         _require(len(self.centers) >= 1, f"centers needs at least one patch, got {self.centers!r}")
+        for name in ("sensor_gains", "actuator_gains"):
+            gains = getattr(self, name)
+            if gains is None:
+                object.__setattr__(self, name, (1.0,) * len(self.centers))
+                continue
+            gains = tuple(gains)
+            _require(
+                len(gains) == len(self.centers)
+                and all(isinstance(g, (int, float)) and math.isfinite(g) and g > 0 for g in gains),
+                f"{name} must hold one finite gain > 0 per patch ({len(self.centers)}), "
+                f"got {gains!r}",
+            )
+            object.__setattr__(self, name, tuple(float(g) for g in gains))
         for name in (
             "sensor_length",
             "actuator_length",

@@ -8,7 +8,7 @@ The homogeneous part is stepped exactly (damped-oscillator transition over h). T
 actuator force is constant over a control period (zero-order hold), and so is the
 centrifugal term, taken as β̇²(t_n + h/2) (q_n + h/2 q̇_n) (explicit: β̇² is ~1e−5 of ω_1²);
 both use the exact response to a constant force. The rigid-motion force enters through
-increments precomputed by `flexjax.drive.rigid_drive`.
+the increments of `flexjax.drive`.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from flexjax._pytree import pytree_dataclass
 from flexjax.constants import ModelConstants
 
 __all__ = [
+    "Plant",
     "PlantState",
     "StepCoefficients",
     "impulse_response",
@@ -29,13 +30,14 @@ __all__ = [
     "sensor_voltages",
     "actuator_force",
     "patch_deflection",
+    "tip_deflection",
     "modal_energy",
 ]
 
 
 @pytree_dataclass
 class PlantState:
-    """Modal coordinates of the three links."""
+    """Modal coordinates of the links."""
 
     q: Array  # (3, r)
     q_dot: Array  # (3, r)
@@ -87,10 +89,25 @@ def oscillator_transition(omega: Array, zeta: Array, h: float) -> tuple[Array, A
 
 
 def step_coefficients(constants: ModelConstants) -> StepCoefficients:
+    """The exact step over `constants.dt` of every mode of `constants`."""
     a11, a12, a21, a22 = oscillator_transition(constants.omega, constants.zeta, constants.dt)
     return StepCoefficients(
         a11=a11, a12=a12, a21=a21, a22=a22, hold_q=(1 - a11) / constants.omega**2, hold_v=a12
     )
+
+
+@pytree_dataclass
+class Plant:
+    """The plant as the closed-loop kernel reads it: its constants and their exact step
+    coefficients, computed once (`Plant.of`) rather than in every step."""
+
+    constants: ModelConstants
+    coefficients: StepCoefficients
+
+    @classmethod
+    def of(cls, constants: ModelConstants) -> Plant:
+        """The plant of `constants` (vmap it over a batch of constants)."""
+        return cls(constants=constants, coefficients=step_coefficients(constants))
 
 
 def plant_step(
@@ -102,31 +119,46 @@ def plant_step(
     beta_d_sq: Array,
     dt: float,
 ) -> PlantState:
-    """One plant step. force_per_mass: (3, r) actuator force / m_j, held; the rest from
-    `Drive` at this step."""
+    """One plant step.
+
+    Args:
+        force_per_mass: (3, r) actuator force / m_j, held over the step.
+        dq_rigid, dv_rigid: (3, r) the rigid forcing's increments over the step
+            (`flexjax.drive.Drive`).
+        beta_d_sq: (3,) β̇² at mid-step.
+
+    Returns the state one step `dt` later.
+    """
     c = coefficients
     q, v = state.q, state.q_dot
-    u = force_per_mass + beta_d_sq[:, None] * (q + (dt / 2) * v)
+    u = force_per_mass + beta_d_sq[..., None] * (q + (dt / 2) * v)
     q_next = c.a11 * q + c.a12 * v + c.hold_q * u + dq_rigid
     v_next = c.a21 * q + c.a22 * v + c.hold_v * u + dv_rigid
     return PlantState(q=q_next, q_dot=v_next)
 
 
 def sensor_voltages(constants: ModelConstants, q: Array) -> Array:
-    """V_s = λ_s A_s q (eq. 15), (3, m); pass q̇ for the exact voltage rate."""
-    return constants.sensor_constant[:, None] * jnp.einsum("lmr,lr->lm", constants.sensor_matrix, q)
+    """V_s = λ_s g_s ⊙ (A_s q) (eq. 15), (3, m); pass q̇ for the exact voltage rate."""
+    gain = constants.sensor_constant[..., None] * constants.sensor_gain
+    return gain * jnp.einsum("lmr,lr->lm", constants.sensor_matrix, q)
 
 
 def actuator_force(constants: ModelConstants, v_act: Array) -> Array:
-    """F_u = λ_a A_aᵀ V_a (eq. 6), (3, r), from actuator voltages (3, m)."""
-    return constants.actuator_constant[:, None] * jnp.einsum(
-        "lmr,lm->lr", constants.actuator_matrix, v_act
+    """F_u = λ_a A_aᵀ (g_a ⊙ V_a) (eq. 6), (3, r), from actuator voltages (3, m)."""
+    volts = constants.actuator_gain * v_act  # (3, m)
+    return constants.actuator_constant[..., None] * jnp.einsum(
+        "lmr,lm->lr", constants.actuator_matrix, volts
     )
 
 
 def patch_deflection(constants: ModelConstants, q: Array) -> Array:
     """w at the patch centres, (3, m) (m)."""
     return jnp.einsum("lmr,lr->lm", constants.patch_shapes, q)
+
+
+def tip_deflection(constants: ModelConstants, q: Array) -> Array:
+    """w(L) of each link, (3,) (m)."""
+    return jnp.einsum("lr,lr->l", constants.tip_shapes, q)
 
 
 def modal_energy(constants: ModelConstants, state: PlantState) -> Array:

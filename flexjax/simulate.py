@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_enable_x64", not args.float32)
     import flexjax
     from flexjax.constants import model_constants
-    from flexjax.drive import make_scenario, rigid_drive
+    from flexjax.drive import rigid_drive, sample_motion
     from flexjax.kinematics import UnreachableError
     from flexjax.plant import sensor_voltages
     from flexjax.rollout import SensorNoise, rollout
@@ -206,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     trajectory = _trajectory(args)
     constants = model_constants(params)
     try:
-        scenario = make_scenario(
+        scenario = sample_motion(
             trajectory, params.geometry, params.dt, params.substeps, args.duration
         )
     except (UnreachableError, ValueError) as error:

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 
 from flexjax.constants import ModelConstants
-from flexjax.drive import Scenario
+from flexjax.drive import SampledMotion
 from flexjax.metrics import find_divergence
 from flexjax.plant import patch_deflection, sensor_voltages
 from flexjax.rollout import RolloutResult, TraceStep
@@ -26,7 +26,7 @@ TRACE_ARRAYS = (
 
 
 def build_trace(
-    scenario: Scenario,
+    motion: SampledMotion,
     constants: ModelConstants,
     result: RolloutResult,
     meta: dict[str, Any],
@@ -45,9 +45,9 @@ def build_trace(
     def append(rows, last):
         return np.concatenate([to_np(rows), to_np(last)[None]], axis=0)
 
-    samples = scenario.samples
+    samples = motion.samples
     trace = {
-        "t": to_np(scenario.t_samples),
+        "t": to_np(motion.t_samples),
         "pose": to_np(samples.pose),
         "rho": to_np(samples.rho),
         "rho_dd": to_np(samples.rho_dd),

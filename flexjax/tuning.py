@@ -43,7 +43,7 @@ from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import ModalGains, modal_feedback
-from flexjax.drive import Drive, make_scenario, rigid_drive
+from flexjax.drive import Drive, rigid_drive, sample_motion
 from flexjax.geometry import HOME_POSE
 from flexjax.objective import CostRecord, ObjectiveWeights
 from flexjax.params import Geometry
@@ -632,7 +632,7 @@ def build_batch(
     differ only in the `varying` leaves."""
     n_plants = plants.omega.shape[0]
     scenarios = [
-        make_scenario(t, geometry, constants.dt, constants.substeps, duration=horizon_s)
+        sample_motion(t, geometry, constants.dt, constants.substeps, duration=horizon_s)
         for t in trajectories
     ]
     lengths = {s.since_stop.shape[0] for s in scenarios}

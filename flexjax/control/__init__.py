@@ -1,11 +1,11 @@
-"""Controllers: pure functions `(params, state, measurement) -> (voltages, state)`.
+"""Control laws, one per file: pure functions `(params, state, measurement) -> (voltages,
+state)` (the `flexjax.loop.Controller` protocol).
 
-Each controller has a parameter pytree with a `build` (or builder function) and, where it
-keeps state, an `init_state()`. `make_controller` assembles the named controllers with
-MODEL.md §6's defaults.
+Each law has a parameter pytree with a `build` (or builder function) and, where it keeps
+state, an `init_state()`. The paper's presets, which run rollouts to design their gains,
+live one layer up, in `flexjax.presets`.
 """
 
-from flexjax.control.base import Controller, Measurement
 from flexjax.control.delay import DelayState, delayed, delayed_init
 from flexjax.control.dvf import VelocityFeedback, velocity_feedback
 from flexjax.control.emc import (
@@ -20,6 +20,7 @@ from flexjax.control.estimation import RateEstimator, estimate_rate, lowpass_coe
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import (
     ModalGains,
+    modal_coordinates,
     modal_estimate,
     modal_feedback,
     modal_filter_matrix,
@@ -28,14 +29,9 @@ from flexjax.control.modal import (
 )
 from flexjax.control.open_loop import constant_voltage, no_control
 from flexjax.control.ppf import PPF, ppf
-from flexjax.control.presets import CONTROLLERS, ControllerSetup, make_controller
 
 __all__ = [
-    "CONTROLLERS",
-    "Controller",
-    "ControllerSetup",
     "DelayState",
-    "Measurement",
     "ModalGains",
     "OnlineEMC",
     "PPF",
@@ -50,7 +46,7 @@ __all__ = [
     "imsc_gains",
     "lowpass_coefficient",
     "lqr_gains",
-    "make_controller",
+    "modal_coordinates",
     "modal_energies",
     "modal_estimate",
     "modal_feedback",

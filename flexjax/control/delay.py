@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass
-from flexjax.control.base import Controller, Measurement
+from flexjax.loop import Controller, Measurement
 
 __all__ = ["DelayState", "delayed", "delayed_init"]
 

@@ -14,9 +14,9 @@ from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants
-from flexjax.control.base import Measurement
 from flexjax.control.estimation import RateEstimator, estimate_rate, lowpass_coefficient
 from flexjax.control.modal import DEFAULT_CUTOFF_HZ
+from flexjax.loop import Measurement
 
 __all__ = ["VelocityFeedback", "velocity_feedback"]
 

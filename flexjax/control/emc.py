@@ -12,10 +12,10 @@ from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants
-from flexjax.control.base import Measurement
 from flexjax.control.estimation import RateEstimator
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import DEFAULT_CUTOFF_HZ, ModalGains, modal_estimate, modal_law
+from flexjax.loop import Measurement
 
 __all__ = [
     "modal_energies",

@@ -17,12 +17,14 @@ from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants
-from flexjax.control.base import Measurement
 from flexjax.control.estimation import RateEstimator, estimate_rate, lowpass_coefficient
+from flexjax.loop import Measurement
 
 __all__ = [
     "ModalGains",
+    "modal_coordinates",
     "modal_filter_matrix",
+    "synthesize",
     "synthesizer_matrix",
     "modal_estimate",
     "modal_law",
@@ -50,6 +52,19 @@ def modal_filter_matrix(constants: ModelConstants, r_ctrl: int) -> Array:
     _check_modes(constants, r_ctrl)
     a_s = constants.sensor_matrix[:, :, :r_ctrl]
     return jax.vmap(jnp.linalg.pinv)(a_s) / constants.sensor_constant[:, None, None]
+
+
+def modal_coordinates(modal_filter: Array, v_sensor: Array) -> Array:
+    """q̂ = W_s V_s (eq. 16): `modal_filter` (3, r_ctrl, m) against sensor voltages
+    (..., 3, m) with any leading axes (samples, members) → (..., 3, r_ctrl). Pass V̇_s
+    for q̂̇. The one place the modal filter is applied."""
+    return jnp.einsum("lkm,...lm->...lk", modal_filter, v_sensor)
+
+
+def synthesize(synthesizer: Array, modal_mass: Array, force_per_mass: Array) -> Array:
+    """V_a = W_a (m ⊙ f_u) (eqs. 19–20): actuator voltages (3, m) of the modal forces per
+    unit modal mass `force_per_mass` (3, r_ctrl), `synthesizer` W_a (3, m, r_ctrl)."""
+    return jnp.einsum("lmk,lk->lm", synthesizer, modal_mass * force_per_mass)
 
 
 def synthesizer_matrix(constants: ModelConstants, r_ctrl: int) -> Array:
@@ -142,9 +157,9 @@ def modal_estimate(
     params: ModalGains, state: RateEstimator | None, measurement: Measurement
 ) -> tuple[Array, Array, RateEstimator | None]:
     """q̂ (3, r_ctrl), q̂̇ (3, r_ctrl) and the next estimator state."""
-    q_hat = jnp.einsum("lkm,lm->lk", params.filter, measurement.v_sensor)
+    q_hat = modal_coordinates(params.filter, measurement.v_sensor)
     if params.velocity == "ideal":
-        return q_hat, jnp.einsum("lkm,lm->lk", params.filter, measurement.v_sensor_rate), state
+        return q_hat, modal_coordinates(params.filter, measurement.v_sensor_rate), state
     q_hat_dot, state = estimate_rate(q_hat, state, params.period, params.lowpass)
     return q_hat, q_hat_dot, state
 
@@ -157,7 +172,7 @@ def modal_law(params: ModalGains, q_hat: Array, q_hat_dot: Array) -> Array:
         energy = params.omega**2 * q_hat**2 + q_hat_dot**2
         chosen = jax.nn.one_hot(jnp.argmax(energy, axis=-1), params.r_ctrl, dtype=force.dtype)
         force = force * chosen
-    return jnp.einsum("lmk,lk->lm", params.synthesizer, params.modal_mass * force)
+    return synthesize(params.synthesizer, params.modal_mass, force)
 
 
 def modal_feedback(

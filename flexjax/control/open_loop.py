@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
-from flexjax.control.base import Measurement
+from flexjax.loop import Measurement
 
 __all__ = ["no_control", "constant_voltage"]
 

@@ -13,8 +13,13 @@ from jax import Array
 
 from flexjax._pytree import pytree_dataclass
 from flexjax.constants import ModelConstants
-from flexjax.control.base import Measurement
-from flexjax.control.modal import modal_filter_matrix, synthesizer_matrix
+from flexjax.control.modal import (
+    modal_coordinates,
+    modal_filter_matrix,
+    synthesize,
+    synthesizer_matrix,
+)
+from flexjax.loop import Measurement
 from flexjax.plant import oscillator_transition
 
 __all__ = ["PPF", "PPFState", "ppf", "PPF_DAMPING"]
@@ -78,9 +83,9 @@ class PPFState:
 
 
 def ppf(params: PPF, state: PPFState, measurement: Measurement) -> tuple[Array, PPFState]:
-    q_hat = jnp.einsum("lkm,lm->lk", params.filter, measurement.v_sensor)
+    q_hat = modal_coordinates(params.filter, measurement.v_sensor)
     force = params.gain * params.omega_f**2 * state.xi
-    volts = jnp.einsum("lmk,lk->lm", params.synthesizer, params.modal_mass * force)
+    volts = synthesize(params.synthesizer, params.modal_mass, force)
     t = params.transition
     xi = t[..., 0, 0] * state.xi + t[..., 0, 1] * state.xi_dot + params.hold[..., 0] * q_hat
     xi_dot = t[..., 1, 0] * state.xi + t[..., 1, 1] * state.xi_dot + params.hold[..., 1] * q_hat

@@ -1,4 +1,7 @@
-"""Named controllers with MODEL.md §6's defaults, ready for a rollout.
+"""The paper's presets and the named controllers with MODEL.md §6's defaults.
+
+Above `flexjax.control` (the laws) because the presets run rollouts: EMC's ratios come
+from an uncontrolled run.
 
 `make_controller(name, constants, drive, ...)` returns a `ControllerSetup`: the pure
 controller function, its parameters and initial state, and a JSON-able description.
@@ -17,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexjax.constants import ModelConstants
-from flexjax.control.base import Controller
 from flexjax.control.dvf import VelocityFeedback, velocity_feedback
 from flexjax.control.emc import (
     OnlineEMC,
@@ -30,6 +32,7 @@ from flexjax.control.emc import (
 from flexjax.control.modal import (
     DEFAULT_CUTOFF_HZ,
     ModalGains,
+    modal_coordinates,
     modal_feedback,
     modal_filter_matrix,
 )
@@ -43,6 +46,8 @@ from flexjax.control.poles import (
 )
 from flexjax.control.ppf import PPF, PPF_DAMPING, ppf
 from flexjax.drive import Drive
+from flexjax.loop import Controller, Sample
+from flexjax.rollout import rollout
 
 __all__ = [
     "CONTROLLERS",
@@ -75,16 +80,21 @@ class ControllerSetup:
 def uncontrolled_energies(constants: ModelConstants, drive: Drive, r_ctrl: int) -> jax.Array:
     """E_ij of eq. (14) from an uncontrolled run of `drive`: time-means of ω² q̂² + q̂̇² with
     the modal filter's estimates q̂ = W_s V_s, q̂̇ = W_s V̇_s, (3, r_ctrl)."""
-    from flexjax.rollout import rollout
-
-    result = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))(
-        constants, drive, no_control
-    )
+    recorded = _uncontrolled(constants, drive)
     w_s = modal_filter_matrix(constants, r_ctrl)
-    gain = constants.sensor_constant[:, None, None] * constants.sensor_matrix  # (3, m, r)
-    estimate = lambda x: jnp.einsum("lkm,lmr,nlr->nlk", w_s, gain, x)  # noqa: E731
-    q_hat, q_hat_dot = estimate(result.recorded.q), estimate(result.recorded.q_dot)
+    q_hat = modal_coordinates(w_s, recorded.measurement.v_sensor)
+    q_hat_dot = modal_coordinates(w_s, recorded.measurement.v_sensor_rate)
     return modal_energies(q_hat, q_hat_dot, constants.omega[:, :r_ctrl])
+
+
+def _record_measurement(constants: ModelConstants, sample: Sample) -> Sample:
+    return sample.replace(controller_state=None)
+
+
+@jax.jit
+def _uncontrolled(constants: ModelConstants, drive: Drive) -> Sample:
+    """The samples (N_c, ...) of an uncontrolled, noise-free run of `drive`."""
+    return rollout(constants, drive, no_control, record=_record_measurement).recorded
 
 
 def paper_simulation_emc(
