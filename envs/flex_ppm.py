@@ -57,7 +57,7 @@ from envs import functional as F
 from envs._packing import Packer, cached, structure_key
 from envs._unroll import unrolled
 from envs.render import DEFAULT_EXAGGERATION, LinkShapes, draw
-from flexjax.drive import make_scenario
+from flexjax.drive import sample_motion
 from flexjax.metrics import DIVERGENCE_DEFLECTION_M
 from flexjax.plant import PlantState
 
@@ -668,7 +668,7 @@ class FlexPPMEnv(gym.Env):
         if self._shapes is None:
             self._shapes = LinkShapes(self.plant_params)
             self._samples = [
-                make_scenario(t, self.plant_params.geometry, self.plant_params.dt,
+                sample_motion(t, self.plant_params.geometry, self.plant_params.dt,
                               self.plant_params.substeps).samples
                 for t in self.trajectories
             ]  # fmt: skip

@@ -44,7 +44,7 @@ from jax import Array
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.control.base import Measurement
-from flexjax.drive import QUADRATURE_POINTS, make_scenario, rigid_drive
+from flexjax.drive import QUADRATURE_POINTS, sample_motion, rigid_drive
 from flexjax.geometry import HOME_POSE
 from flexjax.metrics import DIVERGENCE_DEFLECTION_M
 from flexjax.objective import ObjectiveWeights, sample_cost
@@ -1000,7 +1000,7 @@ def _pool_rows(trajectories, plant: PlantParams, full: ModelConstants, links, dt
                 "the trajectories of a pool must share duration and motion time, got "
                 f"{timing} and {this} (s)"
             )
-        scenario = make_scenario(trajectory, plant.geometry, plant.dt, k, dtype=dtype)
+        scenario = sample_motion(trajectory, plant.geometry, plant.dt, k, dtype=dtype)
         n_c = scenario.since_stop.shape[0] // k
 
         def per_step(x: Array, n_c: int = n_c) -> np.ndarray:  # (N, ..., 3) → (N_c, k·…·L)

@@ -40,7 +40,7 @@ from flexjax.control.presets import (
     paper_experiment_emc,
     paper_simulation_emc,
 )
-from flexjax.drive import make_scenario, rigid_drive
+from flexjax.drive import sample_motion, rigid_drive
 from flexjax.rollout import measure
 
 __all__ = [
@@ -196,7 +196,7 @@ def emc(
         gains = paper_experiment_emc(constants, velocity=velocity, cutoff_hz=cutoff)
     elif preset == "paper-simulation":
         plant = base.plant_params
-        scenario = make_scenario(base.trajectories[0], plant.geometry, plant.dt, plant.substeps)
+        scenario = sample_motion(base.trajectories[0], plant.geometry, plant.dt, plant.substeps)
         drive = rigid_drive(scenario, constants)
         n_modes = default_r_ctrl(env) if r_ctrl is None else r_ctrl
         gains, _ = paper_simulation_emc(constants, drive, n_modes, weighting, velocity, cutoff)

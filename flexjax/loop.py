@@ -31,7 +31,7 @@ from jax import Array
 
 from flexjax._pytree import pytree_dataclass
 from flexjax.drive import Drive
-from flexjax.objective import ObjectiveWeights, cost_rate
+from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights, cost_rate
 from flexjax.plant import (
     Plant,
     PlantState,
@@ -138,7 +138,7 @@ def control_step(
     t: Array,
     index: Array,
     noise: SensorNoise | None = None,
-    weights: ObjectiveWeights = ObjectiveWeights(),
+    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
 ) -> tuple[LoopState, Sample]:
     """One control period of the closed loop (the module docstring's steps 1–4).
 

@@ -32,7 +32,7 @@ from jax import Array
 from flexjax.constants import ModelConstants
 from flexjax.plant import PlantState, modal_energy, patch_deflection, tip_deflection
 
-__all__ = ["ObjectiveWeights", "cost_rate", "vibration_rate", "phase_weight"]
+__all__ = ["DEFAULT_WEIGHTS", "ObjectiveWeights", "cost_rate", "vibration_rate", "phase_weight"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +65,9 @@ class ObjectiveWeights:
     def vibration_only(self) -> ObjectiveWeights:
         """These weights with effort and saturation 0: the cost of `loss_vib`."""
         return dataclasses.replace(self, effort=0.0, saturation=0.0)
+
+
+DEFAULT_WEIGHTS = ObjectiveWeights()
 
 
 def vibration_rate(

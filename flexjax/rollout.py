@@ -20,7 +20,7 @@ from flexjax._pytree import pytree_dataclass
 from flexjax.constants import ModelConstants
 from flexjax.drive import Drive
 from flexjax.loop import Controller, LoopState, Sample, SensorNoise, control_step
-from flexjax.objective import ObjectiveWeights
+from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights
 from flexjax.plant import Plant, PlantState, patch_deflection, step_coefficients
 
 __all__ = [
@@ -125,7 +125,7 @@ def rollout(
     controller_state: Any = None,
     initial_state: PlantState | None = None,
     record: Record = record_trace,
-    weights: ObjectiveWeights = ObjectiveWeights(),
+    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
     noise: SensorNoise | None = None,
     unroll: int = 1,
     checkpoint_every: int | None = None,
@@ -266,7 +266,7 @@ def rollout_batch(
     initial_state: PlantState | None = None,
     record: Record = record_trace,
     in_axes: Mapping[str, Any] | None = None,
-    weights: ObjectiveWeights = ObjectiveWeights(),
+    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
     noise: SensorNoise | None = None,
     unroll: int = 1,
     checkpoint_every: int | None = None,

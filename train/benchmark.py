@@ -84,7 +84,7 @@ def classical_candidates(suite: Any) -> dict[str, Any]:
     r_ctrl = suite.config.controlled_modes(c)
     cutoff = suite.config.velocity_cutoff_hz()
     params = suite.params
-    circle = fj.make_scenario(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
+    circle = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
     drive = fj.rigid_drive(circle, c)
     emc, _ = paper_simulation_emc(c, drive, r_ctrl, SIMULATION_WEIGHTING, "estimated", cutoff)
     emc_ideal, _ = paper_simulation_emc(c, drive, r_ctrl, SIMULATION_WEIGHTING, "ideal", cutoff)

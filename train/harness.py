@@ -53,7 +53,7 @@ import numpy as np
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.control import modal_filter_matrix, no_control
 from flexjax.control.base import Measurement
-from flexjax.drive import make_scenario, rigid_drive
+from flexjax.drive import sample_motion, rigid_drive
 from flexjax.geometry import HOME_POSE
 from flexjax.metrics import (
     reference_from_uncontrolled,
@@ -273,7 +273,7 @@ def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
             _stack(nominal, n) if plants is None else jax.tree.map(lambda *x: jnp.stack(x), *plants)
         )
         scenarios = [
-            make_scenario(t, params.geometry, params.dt, params.substeps, dtype=dtype)
+            sample_motion(t, params.geometry, params.dt, params.substeps, dtype=dtype)
             for t in trajectories
         ]
         stacked = jax.tree.map(lambda *x: jnp.stack(x), *scenarios)

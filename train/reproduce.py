@@ -134,8 +134,8 @@ def _trajectory(n_rev: int, t_ramp: float) -> fj.PaperCircle:
 
 def _drive(
     params: fj.PlantParams, constants: fj.ModelConstants, trajectory
-) -> tuple[fj.Scenario, fj.Drive]:
-    scenario = fj.make_scenario(trajectory, params.geometry, params.dt, params.substeps)
+) -> tuple[fj.SampledMotion, fj.Drive]:
+    scenario = fj.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
     return scenario, fj.rigid_drive(scenario, constants)
 
 

@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     params = PlantParams()
     nominal = flexjax.model_constants(params)
     trajectory = flexjax.PaperCircle(n_rev=args.n_rev, rest=args.rest)
-    scenario = flexjax.make_scenario(trajectory, params.geometry, params.dt, params.substeps)
+    scenario = flexjax.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
     ratios = jnp.asarray(PAPER_RATIOS)
     cost = CostRecord()
 

@@ -166,7 +166,7 @@ def build_problem(profile: Profile, seed: int) -> Problem:
     params = fj.preset("paper-simulation")
     constants = fj.model_constants(params)
     r_ctrl = params.modal.r_ctrl
-    scenario = fj.make_scenario(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
+    scenario = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
     paper_emc, ratios = paper_simulation_emc(constants, fj.rigid_drive(scenario, constants), r_ctrl)
     imsc = imsc_gains(constants, r_ctrl, SIMULATION_WEIGHTING)
     mix = ScenarioMix(rest_s=profile.rest_s)
@@ -685,7 +685,7 @@ def _bench_problem(horizon_s: float, batch: int, seed: int = 0):
     params = fj.PlantParams()
     constants = fj.model_constants(params)
     n_rev = max(5, math.ceil(5 * horizon_s))
-    scenario = fj.make_scenario(
+    scenario = fj.sample_motion(
         fj.PaperCircle(n_rev=n_rev, rest=0.0), params.geometry, params.dt, params.substeps
     )
     drive = fj.rigid_drive(scenario, constants)

@@ -75,7 +75,7 @@ def test_plant_matches_a_flexjax_rollout_at_the_same_voltages(params):
         move_time=0.02,
         rest=0.01,
     )
-    scenario = fj.make_scenario(trajectory, plant.geometry, plant.dt, 1)
+    scenario = fj.sample_motion(trajectory, plant.geometry, plant.dt, 1)
     drive = fj.rigid_drive(scenario, constants)
     volts = (action * 20.0).reshape(3, 3)
     rollout = jax.jit(fj.rollout, static_argnames=("controller", "record", "unroll"))

@@ -76,7 +76,7 @@ def _library_cost(volts, duration):
     """The tuning loss of the paper circle under constant `volts`, in flexjax (T = dt)."""
     params = fj.PlantParams()
     constants = fj.model_constants(params)
-    scenario = fj.make_scenario(fj.PaperCircle(), params.geometry, params.dt, 1)
+    scenario = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, 1)
     drive = jax.tree.map(
         lambda x: x[: int(round(duration / params.dt))], fj.rigid_drive(scenario, constants)
     )

@@ -26,7 +26,7 @@ from flexjax import (
     PatchParams,
     PlantParams,
     PlantState,
-    make_scenario,
+    sample_motion,
     model_constants,
     rigid_drive,
     rollout,
@@ -203,7 +203,7 @@ def constants3():
 def circle_drive(constants):
     """The paper circle, shortened: one revolution, 50 ms rest (2510 plant steps)."""
     circle = PaperCircle(n_rev=1, rest=0.05)
-    scenario = make_scenario(circle, Geometry(), constants.dt, constants.substeps)
+    scenario = sample_motion(circle, Geometry(), constants.dt, constants.substeps)
     return rigid_drive(scenario, constants)
 
 

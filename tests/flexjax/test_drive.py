@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexjax import Geometry, PaperCircle, PointToPoint, UnreachableError, make_scenario
+from flexjax import Geometry, PaperCircle, PointToPoint, UnreachableError, sample_motion
 from flexjax.geometry import HOME_POSE
 from tests.flexjax._reference import circle_joint_motion, ik_reference
 
@@ -51,7 +51,7 @@ def test_point_to_point_out_of_workspace_raises_naming_time_and_pose(end, why):
     end = np.array(end)
     move = PointToPoint(start=jnp.asarray(HOME), end=jnp.asarray(end), move_time=0.2, rest=0.05)
     with pytest.raises(UnreachableError) as info:
-        make_scenario(move, GEOMETRY, dt=1e-4, substeps=1)
+        sample_motion(move, GEOMETRY, dt=1e-4, substeps=1)
     assert isinstance(info.value, ValueError)
     named = _parse(info.value)
     times = np.arange(0, 2500) * 1e-4
@@ -72,7 +72,7 @@ def test_stroke_violation_reports_the_slider_position():
         start=jnp.asarray(HOME), end=jnp.array([-0.1, 0.0, math.pi / 6]), move_time=0.2
     )
     with pytest.raises(UnreachableError) as info:
-        make_scenario(move, GEOMETRY, dt=1e-4, substeps=1)
+        sample_motion(move, GEOMETRY, dt=1e-4, substeps=1)
     rho_text = re.search(r"rho=\[([^\]]+)\]", str(info.value)).group(1)
     rho = np.array([float(v) for v in rho_text.split()])
     assert rho[0] > 0.25 - 1e-4
@@ -83,7 +83,7 @@ def test_large_circle_is_unreachable():
     where the named pose is on that circle."""
     circle = PaperCircle(radius=0.2)
     with pytest.raises(UnreachableError) as info:
-        make_scenario(circle, GEOMETRY, dt=1e-4, substeps=1)
+        sample_motion(circle, GEOMETRY, dt=1e-4, substeps=1)
     named = _parse(info.value)
     assert 0 <= named["t"] <= circle.duration
     assert math.hypot(named["x"] - circle.center_x, named["y"] - circle.center_y) == pytest.approx(
@@ -93,7 +93,7 @@ def test_large_circle_is_unreachable():
 
 def test_unchecked_scenario_stays_finite():
     """With check=False an unreachable trajectory gives finite values (never NaN)."""
-    scenario = make_scenario(
+    scenario = sample_motion(
         PaperCircle(radius=0.2), GEOMETRY, dt=1e-4, substeps=1, duration=0.05, check=False
     )
     for leaf in (scenario.nodes.rho, scenario.nodes.rho_dd, scenario.nodes.beta_dd):
@@ -103,7 +103,7 @@ def test_unchecked_scenario_stays_finite():
 def test_scenario_sampling_grid():
     """Samples at t = n T_c, n = 0 … N_c; nodes at the 3-point Gauss–Legendre points of
     every plant step; the motion there equals the closed form."""
-    scenario = make_scenario(PaperCircle(), GEOMETRY, dt=1e-4, substeps=2, duration=0.01)
+    scenario = sample_motion(PaperCircle(), GEOMETRY, dt=1e-4, substeps=2, duration=0.01)
     np.testing.assert_allclose(scenario.t_samples, np.arange(51) * 2e-4, atol=1e-15)
     assert scenario.nodes.rho.shape == (100, 3, 3)
     assert scenario.mid.rho.shape == (100, 3)

@@ -23,7 +23,7 @@ from flexjax import (
     ModalParams,
     PaperCircle,
     PlantParams,
-    make_scenario,
+    sample_motion,
     model_constants,
     rigid_drive,
 )
@@ -109,7 +109,7 @@ def simulated_q(circle: PaperCircle, dt: float, modal: ModalParams | None = None
     """q of the library at t = n dt, n = 0 … N (recorded samples and the final state)."""
     params = PlantParams(dt=dt, control_period=dt, modal=modal or ModalParams())
     constants = model_constants(params)
-    scenario = make_scenario(circle, Geometry(), dt, params.substeps)
+    scenario = sample_motion(circle, Geometry(), dt, params.substeps)
     result = rollout_jit(constants, rigid_drive(scenario, constants), no_control)
     return np.concatenate([np.asarray(result.recorded.q), np.asarray(result.state.q)[None]])
 
@@ -216,7 +216,7 @@ def test_float32_rollout_stays_float32_and_close_to_reference(paper_circle_refer
     circle, q_ref = paper_circle_reference
     params = PlantParams()
     constants = model_constants(params, dtype=jnp.float32)
-    scenario = make_scenario(circle, Geometry(), params.dt, params.substeps, dtype=jnp.float32)
+    scenario = sample_motion(circle, Geometry(), params.dt, params.substeps, dtype=jnp.float32)
     drive = rigid_drive(scenario, constants)
     result = rollout_jit(constants, drive, no_control)
     assert drive.dq.dtype == result.recorded.q.dtype == result.state.q.dtype == jnp.float32

@@ -14,7 +14,7 @@ from flexjax import (
     PlantParams,
     PlantState,
     PointToPoint,
-    make_scenario,
+    sample_motion,
     model_constants,
     rigid_drive,
 )
@@ -65,7 +65,7 @@ def test_energy_is_conserved_without_damping_or_motion():
     still = PointToPoint(
         start=jnp.array(HOME_POSE), end=jnp.array(HOME_POSE), move_time=0.2, rest=0.3
     )
-    scenario = make_scenario(still, Geometry(), params.dt, params.substeps)
+    scenario = sample_motion(still, Geometry(), params.dt, params.substeps)
     drive = rigid_drive(scenario, constants)
     assert drive.dq.shape[0] == 5000
     assert float(jnp.abs(drive.dq).max()) == 0.0 and float(jnp.abs(drive.beta_d_sq).max()) == 0.0

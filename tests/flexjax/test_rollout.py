@@ -12,7 +12,7 @@ from flexjax import (
     PaperCircle,
     PlantParams,
     PlantState,
-    make_scenario,
+    sample_motion,
     model_constants,
     rigid_drive,
     rollout,
@@ -36,7 +36,7 @@ def _stack(trees):
 
 def _drive(constants, circle=None, substeps=1):
     circle = PaperCircle() if circle is None else circle
-    scenario = make_scenario(circle, GEOMETRY, constants.dt, substeps, duration=DURATION)
+    scenario = sample_motion(circle, GEOMETRY, constants.dt, substeps, duration=DURATION)
     return rigid_drive(scenario, constants)
 
 

@@ -29,7 +29,7 @@ SCRIPT = textwrap.dedent(
     mesh = Mesh(np.array(jax.devices()), ("batch",))
     params = fj.PlantParams()
     c = fj.model_constants(params)
-    sc = fj.make_scenario(fj.PaperCircle(n_rev=1, rest=0.02), params.geometry, params.dt, 1)
+    sc = fj.sample_motion(fj.PaperCircle(n_rev=1, rest=0.02), params.geometry, params.dt, 1)
     drive = fj.rigid_drive(sc, c)
     rng = np.random.default_rng(0)
     state = PlantState(q=jnp.zeros((6, 3, 5)), q_dot=jnp.asarray(rng.normal(0, 1e-3, (6, 3, 5))))

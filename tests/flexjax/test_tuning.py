@@ -179,7 +179,7 @@ def test_batch_members_use_their_own_plant(params, constants, batch):
     for b, m in enumerate(members):
         assert (m.scenario, m.plant) == (b // 2, b % 2)
         np.testing.assert_array_equal(robust.constants.omega[b], plants.omega[m.plant])
-    scenario = fj.make_scenario(
+    scenario = fj.sample_motion(
         trajectories[1], params.geometry, params.dt, params.substeps, duration=HORIZON_S
     )
     plant = jax.tree.map(lambda x: x[1], plants)
@@ -285,7 +285,7 @@ def test_draws_may_vary_only_in_the_named_leaves(params, constants):
 
 
 def test_shared_drive_batch(params, constants, emc):
-    scenario = fj.make_scenario(
+    scenario = fj.sample_motion(
         tiny_trajectories(0)[0], params.geometry, params.dt, params.substeps, duration=HORIZON_S
     )
     drive = fj.rigid_drive(scenario, constants)

@@ -88,7 +88,7 @@ def test_classical_records_equal_a_single_flexjax_rollout(suite, classical):
     records = H.run_classical(suite, "random_smooth", candidate)
     s = suite.set("random_smooth")
     p = suite.params
-    scenario = fj.make_scenario(s.trajectories[0], p.geometry, p.dt, p.substeps)
+    scenario = fj.sample_motion(s.trajectories[0], p.geometry, p.dt, p.substeps)
     drive = fj.rigid_drive(scenario, suite.nominal)
     run = jax.jit(fj.rollout, static_argnames=("controller", "record", "unroll"))
     single = run(suite.nominal, drive, modal_feedback, candidate.params, candidate.state)

@@ -135,7 +135,7 @@ def test_emc_ratios_equal_an_independent_recomputation(output):
     trajectory = fj.PaperCircle(
         n_rev=config["n_rev"], t_ramp=config["t_ramp_s"], rest=config["rest_s"]
     )
-    scenario = fj.make_scenario(trajectory, params.geometry, params.dt, params.substeps)
+    scenario = fj.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
     drive = fj.rigid_drive(scenario, constants)
     run = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))
     recorded = run(constants, drive, no_control).recorded
