@@ -1,4 +1,5 @@
-"""Benchmark: `python -m flexjax.bench --json` prints one JSON object.
+"""The plant's speed keys: `python -m flexjax.bench --json` prints one JSON object
+(`python -m train.bench --json` prints these and every other key of the project).
 
 Workload (issue 2): 3 links × 5 modes, float64, 10 kHz plant and controller, 1 s of the
 paper circle, the loop closed through the modal filter, per-mode gains on 3 modes and the
@@ -14,7 +15,6 @@ subprocess, because XLA's device count is fixed when JAX starts.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import os
@@ -28,10 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 
 HORIZON_S = 1.0
-# Optional providers of more keys, found by name at run time so that the library never
-# imports its dependants: each module has bench_keys(quick) -> dict. A provider whose
-# extra is missing is reported under "skipped".
-PROVIDERS = ("train.tune", "envs.bench")
 DEFAULT_BATCHES = (256, 512, 1024, 2048)
 SHARDED_BATCHES = (256, 1024, 2048, 4096)
 SPEEDUP_BATCHES = (256, 1024)
@@ -73,7 +69,7 @@ def workload(horizon_s: float = HORIZON_S):
     """Constants, drive (1 s of the paper circle), modal gains and a record function."""
     from flexjax.constants import model_constants
     from flexjax.control.emc import emc_gains
-    from flexjax.control.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
+    from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
     from flexjax.drive import rigid_drive, sample_motion
     from flexjax.params import PlantParams
     from flexjax.trajectories import PaperCircle
@@ -104,7 +100,7 @@ def _forward_fn(constants, drive, gains, mesh=None):
     def forward(state0):
         result = rollout_batch(
             constants, drive, modal_feedback, gains, None, state0, record_nothing,
-            batched=("initial_state",), mesh=mesh,
+            in_axes={"initial_state": 0}, mesh=mesh,
         )  # fmt: skip
         return result.state
 
@@ -245,7 +241,7 @@ def measure_grad(batch: int = 256) -> dict:
             None,
             state,
             deflection_sq,
-            batched=("initial_state",),
+            in_axes={"initial_state": 0},
         )
         return jnp.mean(jnp.sum(result.recorded, axis=-1))
 
@@ -327,14 +323,6 @@ def run(quick: bool = False) -> dict:
     report[f"grad_over_forward_batch{batch_grad['grad_batch_size']}"] = batch_grad[
         "grad_over_forward"
     ]
-    for module_name in PROVIDERS:
-        _log(f"{module_name}.bench_keys ...")
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError as error:
-            report["skipped"][module_name] = f"not importable ({error}); pip install 'flexjax[all]'"
-            continue
-        report.update(module.bench_keys(quick=quick))
     return report
 
 

@@ -49,6 +49,7 @@ __all__ = [
     "SensorNoise",
     "control_step",
     "measure",
+    "white_noise",
 ]
 
 
@@ -81,23 +82,22 @@ class SensorNoise:
 
     def draw(self, index: Array, shape: tuple[int, ...], dtype) -> Array:
         """σ ε_n of sample `index`, `shape`."""
-        white = jax.random.normal(jax.random.fold_in(self.key, index), shape, dtype)
-        return self.sigma * white
+        return self.sigma * white_noise(jax.random.fold_in(self.key, index), shape, dtype)
 
 
-def measure(
-    plant: Plant,
-    state: PlantState,
-    t: Array,
-    noise: SensorNoise | None = None,
-    index: Array | None = None,
-) -> Measurement:
-    """The measurement of `state` at sample `index` (time `t`): sensor voltages with the
-    noise of that sample, and the privileged exact rate and modal state."""
+def white_noise(key: Array, shape: tuple[int, ...], dtype) -> Array:
+    """ε ~ N(0, 1) of `shape` from `key`: every sensor-noise draw of the project."""
+    return jax.random.normal(key, shape, dtype)
+
+
+def measure(plant: Plant, state: PlantState, t: Array, noise: Array | None = None) -> Measurement:
+    """The measurement of `state` at time `t`: sensor voltages plus `noise` (the
+    sample's σ ε, (3, m); None: noise-free), and the privileged exact rate and modal
+    state."""
     constants = plant.constants
     v_sensor = sensor_voltages(constants, state.q)
     if noise is not None:
-        v_sensor = v_sensor + noise.draw(index, v_sensor.shape, v_sensor.dtype)
+        v_sensor = v_sensor + noise
     return Measurement(
         t=t,
         v_sensor=v_sensor,
@@ -136,8 +136,7 @@ def control_step(
     state: LoopState,
     forcing: Drive,
     t: Array,
-    index: Array,
-    noise: SensorNoise | None = None,
+    noise: Array | None = None,
     weights: ObjectiveWeights = DEFAULT_WEIGHTS,
 ) -> tuple[LoopState, Sample]:
     """One control period of the closed loop (the module docstring's steps 1–4).
@@ -146,15 +145,16 @@ def control_step(
         plant: the plant (`Plant.of(constants)`).
         controller: a `Controller`, with its `controller_params` and, in `state`, its
             state.
-        state: the plant and controller states at sample `index` (time `t`).
+        state: the plant and controller states at the sample (time `t`).
         forcing: the period's rigid forcing, k plant steps: leaves (k, ...).
-        noise: the sensor noise (None: noise-free).
+        noise: the sample's sensor noise σ ε, (3, m) (`SensorNoise.draw`; None:
+            noise-free).
         weights: the objective whose cost is summed over the period.
 
     Returns the state at the next sample and the `Sample` of this one.
     """
     constants = plant.constants
-    measurement = measure(plant, state.plant, t, noise, index)
+    measurement = measure(plant, state.plant, t, noise)
     v_cmd, controller_state = controller(controller_params, state.controller, measurement)
     v_cmd = v_cmd.astype(constants.omega.dtype)
     v_act = jnp.clip(v_cmd, -constants.v_saturation, constants.v_saturation)

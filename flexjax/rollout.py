@@ -117,6 +117,13 @@ def _sample_grid(constants: ModelConstants, n_samples: int, dtype) -> tuple[Arra
     return index.astype(dtype) * (constants.dt * constants.substeps), index
 
 
+def _noise_draw(noise: SensorNoise | None, index: Array, constants: ModelConstants):
+    if noise is None:
+        return None
+    shape = constants.sensor_matrix.shape[-3:-1]  # (3, m)
+    return noise.draw(index, shape, constants.omega.dtype)
+
+
 def rollout(
     constants: ModelConstants,
     drive: Drive,
@@ -146,8 +153,9 @@ def rollout(
 
     def body(carry, x):
         forcing, t, n = x
+        draw = _noise_draw(noise, n, constants)
         carry, sample = control_step(
-            plant, controller, controller_params, carry, forcing, t, n, noise, weights
+            plant, controller, controller_params, carry, forcing, t, draw, weights
         )
         return carry, record(constants, sample)
 
@@ -330,9 +338,8 @@ def rollout_batch(
 
     def member(c, coeffs, params, noise_, carry, forcing, t, n):
         plant = Plant(constants=c, coefficients=coeffs)
-        carry, sample = control_step(
-            plant, controller, params, carry, forcing, t, n, noise_, weights
-        )
+        draw = _noise_draw(noise_, n, c)
+        carry, sample = control_step(plant, controller, params, carry, forcing, t, draw, weights)
         return carry, record(c, sample)
 
     vmapped = jax.vmap(

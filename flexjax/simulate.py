@@ -101,8 +101,9 @@ def _trajectory(args):
 
 def _controller(args, constants, drive):
     """(controller, params, state, description, modal filter or None)."""
-    from flexjax.control import ModalGains, constant_voltage, delayed, delayed_init, make_controller
+    from flexjax.control import ModalGains, constant_voltage, delayed, delayed_init
     from flexjax.control.emc import OnlineEMC
+    from flexjax.presets import make_controller
 
     if args.gains is not None:
         return _tuned_controller(args, constants)
@@ -192,11 +193,14 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_enable_x64", not args.float32)
     import flexjax
     from flexjax.constants import model_constants
+    from flexjax.control.modal import modal_coordinates
     from flexjax.drive import rigid_drive, sample_motion
     from flexjax.kinematics import UnreachableError
+    from flexjax.loop import SensorNoise
     from flexjax.plant import sensor_voltages
-    from flexjax.rollout import SensorNoise, rollout
+    from flexjax.rollout import rollout
     from flexjax.trace import build_trace, load_trace, save_trace
+    from flexjax.trajectories import describe_trajectory
 
     try:
         params = _params(args)
@@ -206,13 +210,11 @@ def main(argv: list[str] | None = None) -> int:
     trajectory = _trajectory(args)
     constants = model_constants(params)
     try:
-        scenario = sample_motion(
-            trajectory, params.geometry, params.dt, params.substeps, args.duration
-        )
+        motion = sample_motion(trajectory, params.geometry, params.dt, params.substeps, args.duration)
     except (UnreachableError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    drive = rigid_drive(scenario, constants)
+    drive = rigid_drive(motion, constants)
     try:
         controller, controller_params, controller_state, controller_meta, modal_filter = (
             _controller(args, constants, drive)
@@ -240,8 +242,8 @@ def main(argv: list[str] | None = None) -> int:
         "dtype": str(constants.omega.dtype),
         "scenario": {
             "name": args.scenario,
-            "trajectory": _describe(trajectory),
-            "duration_s": float(scenario.t_samples[-1]),
+            "trajectory": describe_trajectory(trajectory),
+            "duration_s": float(motion.t_samples[-1]),
         },
         "controller": dict(controller_meta, noise_sigma_V=args.noise),
         "params": dataclasses.asdict(params),
@@ -256,22 +258,12 @@ def main(argv: list[str] | None = None) -> int:
                 np.asarray(sensor_voltages(constants, result.state.q))[None],
             ]
         )
-        q_hat = np.einsum("lkm,nlm->nlk", np.asarray(modal_filter), v_sensor)
-    trace = build_trace(scenario, constants, result, meta, q_hat=q_hat)
+        q_hat = np.asarray(modal_coordinates(modal_filter, v_sensor))
+    trace = build_trace(motion, constants, result, meta, q_hat=q_hat)
     path = save_trace(args.out, trace)
     print(summary(load_trace(path)))
     print(f"trace written to {path} ({elapsed:.2f} s incl. compilation)")
     return 0
-
-
-def _describe(trajectory) -> dict:
-    out = {"family": type(trajectory).__name__}
-    for field in dataclasses.fields(trajectory):
-        value = getattr(trajectory, field.name)
-        out[field.name] = (
-            np.asarray(value).tolist() if not isinstance(value, (int, float)) else value
-        )
-    return out
 
 
 if __name__ == "__main__":

@@ -1,18 +1,31 @@
-"""Platform trajectories t ↦ p(t) = (x_p, y_p, φ_p) (MODEL.md §2).
+"""Platform trajectories t ↦ p(t) = (x_p, y_p, φ_p) (MODEL.md §2), and the one sampler
+of training, validation and test sets.
 
 Each family is a pytree (numeric fields are leaves, so a batch of trajectories of one
 family is a pytree with a leading axis; the timing fields are static, since they fix the
 number of steps). `pose(t)` is pure JAX and at least twice differentiable in t; the
 piecewise definitions use `jnp.where` on half-open intervals [a, b), so the derivative at
 a knot is that of the piece that starts there (with `jnp.clip` it would be the average).
+
+`sample_trajectories(split, seed, n, horizon_s, mix)` draws every trajectory set of the
+project (tuning, the environments' pools, the benchmark's test sets): the split's name is
+part of the random stream, so equal seeds of different splits draw different sets, and
+`check_disjoint` verifies on content (`trajectory_hash`) that no trajectory is in two
+splits (MODEL.md §7). The paper circle itself is a test member only: the sampler never
+draws it.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import math
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
@@ -24,8 +37,16 @@ __all__ = [
     "PaperCircle",
     "PointToPoint",
     "RandomSmooth",
+    "SPLITS",
     "Trajectory",
+    "TrajectoryMix",
+    "check_disjoint",
+    "describe_trajectory",
+    "sample_trajectories",
+    "trajectory_hash",
 ]
+
+SPLITS = ("train", "validation", "test")
 
 
 def smoothstep(s: Array) -> Array:
@@ -213,3 +234,190 @@ class RandomSmooth:
 
 
 Trajectory = PaperCircle | PointToPoint | RandomSmooth
+
+
+# ---------------------------------------------------------------------------------------
+# the sampler
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajectoryMix:
+    """How a set of trajectories of one `horizon_s` is drawn (seconds, metres, radians).
+
+    Fractions of the set per family (normalised; rounded so that they sum to n):
+
+    - circles: eq. (21) variants, radius and centre offset uniform, revolution frequency
+      from `circle_frequencies_hz` with as many revolutions as fill `horizon_s − rest_s`,
+      start ramp from `circle_ramps_s`;
+    - random smooth: `RandomSmooth.sample` with `smooth_harmonics`, `smooth_offset_m`,
+      `smooth_rotation_rad`, `smooth_frequency_hz`, `smooth_window_s`, moving for
+      `horizon_s − rest_s`;
+    - point to point: quintic moves between two poses uniform in a box around home, move
+      time uniform in `p2p_move_s`, after a uniform delay (both rounded to
+      `p2p_time_grid_s`, which bounds the number of distinct timings).
+    """
+
+    circles: float = 0.4
+    random_smooth: float = 0.35
+    point_to_point: float = 0.25
+    rest_s: float = 0.3
+    circle_radius_m: tuple[float, float] = (0.005, 0.012)
+    circle_offset_m: float = 0.004
+    circle_frequencies_hz: tuple[float, ...] = (4.0, 5.0, 6.0)
+    circle_ramps_s: tuple[float, ...] = (1e-3, 2e-3, 5e-3, 10e-3)
+    smooth_harmonics: int = 3
+    smooth_offset_m: float = 0.015
+    smooth_rotation_rad: float = math.radians(3.0)
+    smooth_frequency_hz: tuple[float, float] = (0.5, 4.0)
+    smooth_window_s: float = 0.05
+    p2p_offset_m: float = 0.012
+    p2p_rotation_rad: float = math.radians(2.0)
+    p2p_move_s: tuple[float, float] = (0.1, 0.4)
+    p2p_time_grid_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        fractions = (self.circles, self.random_smooth, self.point_to_point)
+        if not (all(f >= 0 and math.isfinite(f) for f in fractions) and sum(fractions) > 0):
+            raise ValueError(f"family fractions must be ≥ 0 with a positive sum, got {fractions}")
+        if not (math.isfinite(self.rest_s) and self.rest_s >= 0):
+            raise ValueError(f"rest_s must be ≥ 0 s, got {self.rest_s!r}")
+
+    @classmethod
+    def only(cls, family: str, **options: Any) -> TrajectoryMix:
+        """A mix of one family ("circles", "random_smooth" or "point_to_point")."""
+        families = ("circles", "random_smooth", "point_to_point")
+        if family not in families:
+            raise ValueError(f"unknown family {family!r}; choose one of {families}")
+        fractions = {name: float(name == family) for name in families}
+        return cls(**{**fractions, **options})
+
+
+def _split_index(split: str) -> int:
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; choose one of {SPLITS}")
+    return SPLITS.index(split)
+
+
+def _counts(mix: TrajectoryMix, n: int) -> np.ndarray:
+    weights = np.array([mix.circles, mix.random_smooth, mix.point_to_point], dtype=float)
+    share = weights / weights.sum() * n
+    counts = np.floor(share).astype(int)
+    for i in np.argsort(-(share - counts))[: n - counts.sum()]:
+        counts[i] += 1
+    return counts
+
+
+def sample_trajectories(
+    split: str,
+    seed: int,
+    n: int,
+    horizon_s: float,
+    mix: TrajectoryMix = TrajectoryMix(),
+    dtype=None,
+) -> list[Trajectory]:
+    """`n` trajectories of duration `horizon_s` for `split` ("train", "validation" or
+    "test"), deterministic in (split, seed): NumPy's generator seeded with (seed, split)
+    draws the static timing fields, JAX's key fold_in(key(seed), split) the random smooth
+    ones. Circles come first, then random smooth, then point-to-point moves."""
+    motion = horizon_s - mix.rest_s
+    if not motion > 0:
+        raise ValueError(f"horizon_s={horizon_s!r} leaves no motion before the {mix.rest_s} s rest")
+    if not (isinstance(n, (int, np.integer)) and n >= 0):
+        raise ValueError(f"n must be an integer ≥ 0, got {n!r}")
+    index = _split_index(split)
+    rng = np.random.default_rng([int(seed), index])
+    key = jax.random.fold_in(jax.random.key(int(seed)), index)
+    dtype = dtype or jnp.result_type(float)
+    n_circles, n_smooth, n_p2p = _counts(mix, int(n))
+    out: list[Trajectory] = []
+    for _ in range(n_circles):
+        f = float(rng.choice(mix.circle_frequencies_hz))
+        ramp = float(rng.choice(mix.circle_ramps_s))
+        n_rev = max(1, int(math.floor((motion - ramp) * f + 1e-9)))
+        stop = n_rev / f + ramp
+        angle = rng.uniform(0, 2 * math.pi)
+        offset = rng.uniform(0, mix.circle_offset_m)
+        out.append(
+            PaperCircle(
+                radius=float(rng.uniform(*mix.circle_radius_m)),
+                center_x=-0.010 + offset * math.cos(angle),
+                center_y=offset * math.sin(angle),
+                frequency_hz=f,
+                n_rev=n_rev,
+                t_ramp=ramp,
+                rest=horizon_s - stop,
+            )
+        )
+    for k in range(n_smooth):
+        out.append(
+            RandomSmooth.sample(
+                jax.random.fold_in(key, k),
+                n_harmonics=mix.smooth_harmonics,
+                max_offset=mix.smooth_offset_m,
+                max_rotation=mix.smooth_rotation_rad,
+                frequency_range_hz=mix.smooth_frequency_hz,
+                motion_time=motion,
+                t_window=mix.smooth_window_s,
+                rest=horizon_s - motion,
+                dtype=dtype,
+            )
+        )
+    home = np.asarray(HOME_POSE)
+    box = np.array([mix.p2p_offset_m, mix.p2p_offset_m, mix.p2p_rotation_rad])
+    grid = mix.p2p_time_grid_s
+    for _ in range(n_p2p):
+        move = min(max(grid * round(rng.uniform(*mix.p2p_move_s) / grid), grid), motion)
+        delay = grid * math.floor(rng.uniform(0, motion - move) / grid + 1e-9)
+        start = home + rng.uniform(-1, 1, 3) * box
+        end = home + rng.uniform(-1, 1, 3) * box
+        out.append(
+            PointToPoint(
+                start=jnp.asarray(start, dtype),
+                end=jnp.asarray(end, dtype),
+                move_time=move,
+                delay=delay,
+                rest=horizon_s - delay - move,
+            )
+        )
+    return out
+
+
+HASH_POINTS = 257  # poses sampled over a trajectory's duration for its content hash
+
+
+def trajectory_hash(trajectory: Trajectory) -> str:
+    """A content hash of `trajectory`: its family, duration, motion time and its poses at
+    `HASH_POINTS` instants over the run (rounded to 1e−12), so that two trajectories that
+    move alike hash alike however they were drawn."""
+    times = jnp.linspace(0.0, float(trajectory.duration), HASH_POINTS)
+    poses = np.asarray(jax.vmap(trajectory.pose)(times), dtype=np.float64)
+    digest = hashlib.sha256(type(trajectory).__name__.encode())
+    digest.update(np.asarray([trajectory.duration, trajectory.motion_time], np.float64).tobytes())
+    digest.update(np.round(poses, 12).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def check_disjoint(sets: Mapping[str, Sequence[Trajectory]]) -> dict[str, list[str]]:
+    """The content hashes of each named set; raises ValueError naming the sets and the
+    member when a trajectory is in two of them."""
+    hashes = {name: [trajectory_hash(t) for t in members] for name, members in sets.items()}
+    seen: dict[str, tuple[str, int]] = {}
+    for name, values in hashes.items():
+        for i, h in enumerate(values):
+            if h in seen and seen[h][0] != name:
+                other, j = seen[h]
+                raise ValueError(
+                    f"trajectory {i} of set {name!r} is trajectory {j} of set {other!r} "
+                    f"(content hash {h}): the sets must be disjoint"
+                )
+            seen.setdefault(h, (name, i))
+    return hashes
+
+
+def describe_trajectory(trajectory: Trajectory) -> dict[str, Any]:
+    """A JSON-able description: family and fields."""
+    out: dict[str, Any] = {"family": type(trajectory).__name__}
+    for f in dataclasses.fields(trajectory):
+        value = getattr(trajectory, f.name)
+        out[f.name] = value if isinstance(value, (int, float)) else np.asarray(value).tolist()
+    return out
