@@ -93,9 +93,9 @@ class FlexPPMEnv(gym.Env):
         self.episode_steps = p.n_steps
         self.program = compiled(p)
         self._layout = self.program.layout
-        self._pool = p.pool
+        self._pool = self.program.flatten_pool(p.pool)
         self._action_shape = (p.n_actions,)
-        self._state: F.EnvState | None = None
+        self._state: tuple[jax.Array, jax.Array] | None = None  # Flat (floats, ints)
         self._chain: jax.Array | None = None
         self._n = 0
         self._done = False
@@ -121,7 +121,7 @@ class FlexPPMEnv(gym.Env):
                     f"got {options['scenario']!r}"
                 )
         self._chain, episode = jax.random.split(self._chain)
-        self._state, host = self.program.reset(self._pool, episode, np.int32(scenario))
+        *self._state, host = self.program.reset(self._pool, episode, np.int32(scenario))
         host = np.asarray(host)
         lay = self._layout
         self._n = 0
@@ -129,7 +129,7 @@ class FlexPPMEnv(gym.Env):
         info = {
             "t": 0.0,
             "since_stop": float(host[lay.scalar("since_stop")]),
-            "scenario": int(self._state.scenario),
+            "scenario": int(np.asarray(self._state[1])[1]),
         }
         return host[lay.obs].astype(np.float32), info
 
@@ -147,7 +147,7 @@ class FlexPPMEnv(gym.Env):
                 f"action has non-finite entries at indices {bad.tolist()}: "
                 f"{a[bad].tolist()} (actions must be finite; values outside [-1, 1] are clipped)"
             )
-        self._state, host = self.program.step(self._pool, self._state, a)
+        *self._state, host = self.program.step(self._pool, *self._state, a)
         host = np.asarray(host)
         lay = self._layout
         t, since, cost, energy, w_max, code, _ = host[lay.scalars].tolist()
@@ -181,7 +181,7 @@ class FlexPPMEnv(gym.Env):
         """The current `envs.functional.EnvState` (privileged: the true plant state)."""
         if self._state is None:
             raise RuntimeError("call reset() first")
-        return self._state
+        return self.program.unpack(*self._state)
 
     def _frame(self) -> np.ndarray:
         if self._shapes is None:
@@ -195,8 +195,9 @@ class FlexPPMEnv(gym.Env):
         if self._state is None:
             index, scenario = 0, 0
         else:
-            index, scenario = int(self._state.step), int(self._state.scenario)
-            q[list(self.links)] = np.asarray(self._state.plant_state.q)
+            state = self.state()
+            index, scenario = int(state.step), int(state.scenario)
+            q[list(self.links)] = np.asarray(state.plant_state.q)
         samples = self._samples[scenario]
         index = min(index, samples.pose.shape[0] - 1)
         return draw(

@@ -59,6 +59,7 @@ __all__ = [
     "build_pool",
     "cost_cap",
     "divergence",
+    "episode_key",
     "episode_plant",
     "observation",
     "observation_bounds",
@@ -122,7 +123,7 @@ def _sensors(params: EnvParams, plant: Plant, state: PlantState, key: Array) -> 
     constants = plant.constants
     shape = constants.sensor_matrix.shape[:2]
     noise = params.noise_sigma * white_noise(key, shape, constants.omega.dtype)
-    return measure(plant, state, jnp.zeros(()), noise if params.noisy else None).v_sensor
+    return measure(constants, state, jnp.zeros(()), noise if params.noisy else None).v_sensor
 
 
 def divergence(plant: Plant, state: PlantState) -> tuple[Array, Array]:
@@ -144,13 +145,19 @@ def cost_cap(params: EnvParams) -> float:
     return phase_max * (DIVERGENCE_DEFLECTION_M / w.deflection_ref_m) ** 2 * params.period
 
 
+def episode_key(key: Array) -> Array:
+    """The key of the episode that `reset(key, …)` starts (`EnvState.key`): the episode's
+    sensor noise of sample n is drawn from fold_in(episode key, n)."""
+    return jax.random.split(key, 3)[2]
+
+
 def reset(
     key: Array, params: EnvParams, scenario: Array | int | None = None
 ) -> tuple[Array, EnvState]:
     """Start an episode at rest: pick a trajectory of the pool (uniformly, or `scenario`
     where it is given and ≥ 0) and, when randomised, draw the plant. Returns the
     observation of sample 0 and the state."""
-    k_scenario, k_plant, k_episode = jax.random.split(key, 3)
+    k_scenario, k_plant, k_episode = jax.random.split(key, 3)  # k_episode: episode_key(key)
     pool = params.pool
     index = jax.random.randint(k_scenario, (), 0, pool.n_scenarios, dtype=jnp.int32)
     if scenario is not None:

@@ -32,16 +32,15 @@ from jax import Array
 from envs import functional as F
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants, model_constants
-from flexjax.control.base import Measurement
 from flexjax.control.emc import imsc_gains
 from flexjax.control.modal import DEFAULT_CUTOFF_HZ, ModalGains, modal_feedback
-from flexjax.control.presets import (
+from flexjax.drive import rigid_drive, sample_motion
+from flexjax.loop import Measurement, measure
+from flexjax.presets import (
     SIMULATION_WEIGHTING,
     paper_experiment_emc,
     paper_simulation_emc,
 )
-from flexjax.drive import sample_motion, rigid_drive
-from flexjax.rollout import measure
 
 __all__ = [
     "POLICIES",
@@ -123,8 +122,10 @@ class ModalPolicy:
         if self.privileged:
             if env_state is None:
                 raise ValueError(f"policy {self.name!r} is privileged: pass env_state")
-            c = env_state.plant.constants(self._link_constants())
-            exact = measure(c, env_state.plant_state, jnp.zeros((), dtype))
+            links = self._link_constants()
+            if env_state.plant is not None:
+                links = env_state.plant.plant(links).constants
+            exact = measure(links, env_state.plant_state, jnp.zeros((), dtype))
             measurement = Measurement(
                 t=exact.t,
                 v_sensor=self._embed(exact.v_sensor, (3, m)),
@@ -196,8 +197,8 @@ def emc(
         gains = paper_experiment_emc(constants, velocity=velocity, cutoff_hz=cutoff)
     elif preset == "paper-simulation":
         plant = base.plant_params
-        scenario = sample_motion(base.trajectories[0], plant.geometry, plant.dt, plant.substeps)
-        drive = rigid_drive(scenario, constants)
+        motion = sample_motion(base.trajectories[0], plant.geometry, plant.dt, plant.substeps)
+        drive = rigid_drive(motion, constants)
         n_modes = default_r_ctrl(env) if r_ctrl is None else r_ctrl
         gains, _ = paper_simulation_emc(constants, drive, n_modes, weighting, velocity, cutoff)
     else:
@@ -286,7 +287,7 @@ def rollout(
         obs, state, pstate, done = carry
         env_state = state if policy.privileged else None
         action, pstate = policy.apply(pstate, obs, env_state)
-        step_key = jax.random.fold_in(state.key, state.step)
+        step_key = jax.random.fold_in(state.key, state.step + 1)
         new_obs, new_state, reward, terminated, truncated, info = F.step(
             step_key, state, action, params
         )

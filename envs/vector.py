@@ -1,10 +1,8 @@
 """`FlexPPMVectorEnv`: N FlexPPM environments stepped in one jitted, vmapped call.
 
 A native `gymnasium.vector.VectorEnv` (`gymnasium.make_vec(id, num_envs=N,
-vectorization_mode="vector_entry_point")`): every `step` is one ahead-of-time compiled
-call of `envs.functional.step` vmapped over the environments, batch axis last inside
-(every elementwise loop then runs over N contiguous values), with the autoreset folded
-into the same call.
+vectorization_mode="vector_entry_point")`): every `step` is one call of
+`envs.functional.step` vmapped over the environments (`envs.compiled`).
 
 Autoreset (`metadata["autoreset_mode"]`, set by the `autoreset_mode` argument):
 
@@ -15,6 +13,10 @@ Autoreset (`metadata["autoreset_mode"]`, set by the `autoreset_mode` argument):
   returned observation is the reset one, the last one is `info["final_obs"]` (and its
   info `info["final_info"]`), masked by `info["_final_obs"]`.
 
+Whether an environment resets is known on the host, so the step is one straight
+computation and the (masked) reset a second call, made only on the steps where an
+episode ends.
+
 Seeding matches the single environment: `reset(seed=s)` seeds environment i with s + i,
 and each later reset of environment i (auto or not) draws from the same key chain as a
 `FlexPPMEnv` reset with seed s + i, so N single environments given the same seeds and
@@ -23,7 +25,7 @@ actions produce the same data (up to round-off of the vectorised arithmetic).
 
 from __future__ import annotations
 
-import time
+import dataclasses
 from typing import Any
 
 import jax
@@ -34,160 +36,22 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from envs import functional as F
-from envs._packing import cached, structure_key
-from envs._unroll import unrolled
-from envs.flex_ppm import FlexPPMEnv, Program, _host, _reason, _split, jax_key, program
+from envs.compiled import SCALAR_INFO, compiled
+from envs.flex_ppm import FlexPPMEnv, jax_key, termination_reason
 
-__all__ = ["FlexPPMVectorEnv", "VectorProgram"]
-
-# How long the host polls a step's result before it blocks on it (s). XLA:CPU runs a
-# step of many environments on a worker thread; a host thread that blocks on the result
-# is then woken by that worker, which on a virtual machine (a cross-vCPU wake-up) costs
-# tens of µs, as much as a third of a 256-environment step. Measured on a 2-core VM,
-# float64, 256 environments: 0.6–1.0e6 steps/s blocking, 1.1–1.35e6 polling (polling
-# with sched_yield in the loop: 0.8–1.3e6). On one core the poll costs nothing: the
-# woken worker preempts it. The bound keeps a long step (thousands of environments, a
-# loaded machine) from spinning a core for long.
-POLL_S = 2e-3
-
-
-def _fetch(array: jax.Array) -> np.ndarray:
-    """`np.asarray(array)`, polling `is_ready()` for up to `POLL_S` seconds first."""
-    if not array.is_ready():
-        deadline = time.perf_counter() + POLL_S
-        while not array.is_ready() and time.perf_counter() < deadline:
-            pass
-    return np.asarray(array)
-
-
-class VectorProgram:
-    """The compiled vector step and reset of one configuration and batch size.
-
-    Arrays are batch-last: episodes (E, N), carry (S, N), chains (N, 2) uint32, host (H, N)
-    as `Program.host` (batch last like the rest: no transposes in the compiled step; the
-    host transposes views).
-
-    - `step_shared(small, rows, episodes, carry, actions) -> (carry, host)`, actions
-      (n_act, N): every environment at the same row of the same scenario (started
-      together: lockstep), which one row serves;
-    - `step_gathered(...)`, the same with each environment's row gathered (compiled on
-      first use);
-    - `reset(small, rows, episodes, carry, chains, mask, scenario) -> (episodes, carry,
-      chains, host, scenarios)`, the environments of `mask` reset (`scenario` (N,) int32,
-      −1 for a random pick), host that of a reset for every environment.
-
-    A step changes neither the episodes nor the key chains, and whether any environment
-    resets (or whether they are in lockstep) is known on the host: so the step is one
-    straight computation, and `FlexPPMVectorEnv` calls `reset` only on the steps where an
-    episode ends (a conditional in the step would copy every array out of it each step).
-    """
-
-    def __init__(self, params: F.EnvParams, num_envs: int):
-        single = program(params)
-        self.single = single
-        n = num_envs
-        h0 = single.dynamic_packer.size
-        n_rows = params.pool.rows.shape[1]
-
-        def select(mask, new, old, axis):
-            shape = [1] * old.ndim
-            shape[axis] = n
-            return jnp.where(mask.reshape(shape), new, old)
-
-        def core(small, rows, episodes, carry, actions, gathered):
-            def load():
-                # Called where the step reads the fields (see `F.step_batch_loaded`), so
-                # that their slicing fuses into the kernels that read them.
-                p = single.full_params(small, rows)
-                states = single.batched_state(episodes, carry)
-                if not p.randomized:
-                    # Every environment has the nominal plant: pass one (environment 0's,
-                    # the same values), which the step reads once instead of N copies.
-                    states = states.replace(plant=jax.tree.map(lambda x: x[..., 0], states.plant))
-                keys = jax.vmap(jax.random.fold_in, in_axes=-1, out_axes=-1)(
-                    states.key, states.step
-                )
-                scenario = episodes[single.scenario_index].astype(jnp.int32)
-                index = jnp.minimum(carry[single.step_index].astype(jnp.int32), n_rows - 1)
-                if gathered:
-                    return keys, states, p, rows[scenario, index].T  # (W, N)
-                return keys, states, p, rows[scenario[0], index[0]]
-
-            obs, states, reward, terminated_, truncated_, info = F.step_batch_loaded(load, actions)
-            dynamic = single.dynamic_packer.pack_batched(_split(states)[0], single.dtype)
-            host = single.host_packer.pack_batched(
-                _host(obs, reward, terminated_, truncated_, info), single.dtype
-            )
-            return dynamic, host
-
-        def step_shared(small, rows, episodes, carry, actions):
-            return core(small, rows, episodes, carry, actions, gathered=False)
-
-        def step_gathered(small, rows, episodes, carry, actions):
-            return core(small, rows, episodes, carry, actions, gathered=True)
-
-        def reset(small, rows, episodes, carry, chains, mask, scenario):
-            p = single.full_params(small, rows)
-            keys = jax.vmap(jax.random.split)(chains)
-            r_episodes, r_dynamic, r_host = jax.vmap(
-                single.env_reset, in_axes=(None, 0, 0), out_axes=-1
-            )(p, keys[:, 1], scenario)
-            episodes = select(mask, r_episodes, episodes, 1)
-            return (
-                episodes,
-                select(mask, r_dynamic, carry, 1),
-                select(mask, keys[:, 0], chains, 0),
-                r_host,
-                episodes[single.scenario_index].astype(jnp.int32),
-            )
-
-        dtype = single.dtype
-        self.episodes_shape = jax.ShapeDtypeStruct((single.episode_packer.size, n), dtype)
-        self.carry_shape = jax.ShapeDtypeStruct((h0, n), dtype)
-        chains = jax.ShapeDtypeStruct((n, 2), jnp.uint32)
-        actions = jax.ShapeDtypeStruct((params.n_actions, n), jnp.float32)  # batch last
-        mask = jax.ShapeDtypeStruct((n,), jnp.bool_)
-        scenario = jax.ShapeDtypeStruct((n,), jnp.int32)
-        fixed = (single.small_shape, single.rows_shape, self.episodes_shape, self.carry_shape)
-        self._step_args = (*fixed, actions)
-        self._gathered_fn = step_gathered
-        self._gathered = None
-        # The episodes and carry are donated to a reset (the env keeps only the new ones);
-        # not the carry to a step: the step reads it while writing the new one, so XLA
-        # would copy it first.
-        self.step_shared = jax.jit(unrolled(step_shared)).lower(*self._step_args).compile()
-        self.reset = (
-            jax.jit(reset, donate_argnums=(2, 3)).lower(*fixed, chains, mask, scenario).compile()
-        )
-        self.h0 = h0
-
-    @property
-    def step_gathered(self):
-        if self._gathered is None:
-            fn = jax.jit(unrolled(self._gathered_fn))
-            self._gathered = fn.lower(*self._step_args).compile()
-        return self._gathered
-
-
-def vector_program(params: F.EnvParams, num_envs: int, same_step: bool = False) -> VectorProgram:
-    """The (cached) compiled programs of `params`' structure and `num_envs` (the same for
-    both autoreset modes: `same_step` is accepted for compatibility)."""
-    del same_step
-    small = params.replace(pool=params.pool.replace(rows=None))
-    key = ("vector", num_envs, structure_key(small, params.pool.rows))
-    return cached(key, lambda: VectorProgram(params, num_envs))
+__all__ = ["FlexPPMVectorEnv"]
 
 
 class FlexPPMVectorEnv(VectorEnv):
     """`num_envs` FlexPPM environments (keyword arguments as `FlexPPMEnv`).
 
     `max_episode_steps` (passed by `gymnasium.make_vec` from the registration) truncates
-    episodes earlier than the scenario's end when it is smaller (with a warning, since it
-    usually means a configuration whose episode is longer than the registered default).
+    episodes earlier than the trajectory's end when it is smaller (with a warning, since
+    it usually means a configuration whose episode is longer than the registered default).
 
     A step's reward and info arrays are views of one fresh array per step (writable;
-    `w_probe` and `v_act` are transposed views), and the masks of the keys every step
-    reports (`_t`, `_cost`, …) are one shared read-only array: copy a mask to change it.
+    `w_probe` and `v_act` are views too), and the masks of the keys every step reports
+    (`_t`, `_cost`, …) are one shared read-only array: copy a mask to change it.
     """
 
     metadata = {
@@ -239,24 +103,18 @@ class FlexPPMVectorEnv(VectorEnv):
         self.single_action_space = spaces.Box(-1.0, 1.0, (params.n_actions,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.program = vector_program(params, num_envs)
-        single = self.program.single
-        self._single = single
-        self._small = single.pack_params(params)
-        self._rows = params.pool.rows
-        self._episodes = jnp.zeros(self.program.episodes_shape.shape, single.dtype)
-        self._carry = jnp.zeros(self.program.carry_shape.shape, single.dtype)
-        self._chains: jax.Array | None = None
+        self.program = compiled(params, num_envs)
+        self._layout = self.program.layout
+        self._pool = self.program.flatten_pool(params.pool)
+        flat = self.program.flat
+        dtype = params.constants.omega.dtype
+        self._floats = jnp.zeros((num_envs, flat.size), dtype)
+        self._ints = jnp.zeros((num_envs, 2 + flat.key_size), jnp.uint32)
+        self._chains: np.ndarray | None = None  # (N, 2) uint32 key chains
         self._needs_reset = np.zeros(num_envs, bool)
         self._all = np.ones(num_envs, bool)  # the info masks of every-step keys (shared)
         self._all.flags.writeable = False
         self._started = False
-        # Host copies of each environment's scenario and step count (the step's counter
-        # advances them all together): lockstep, one pool row for all, changes only on
-        # resets.
-        self._scenarios = np.zeros(num_envs, np.int64)
-        self._steps = np.zeros(num_envs, np.int64)
-        self._lockstep = True
         self._render_env: FlexPPMEnv | None = None
 
     def reset(
@@ -284,7 +142,7 @@ class FlexPPMVectorEnv(VectorEnv):
             scenario = np.broadcast_to(np.asarray(options["scenario"], np.int32), (n,)).copy()
             if np.any((scenario < 0) | (scenario >= self.params.pool.n_scenarios)):
                 raise ValueError(f"options['scenario'] out of range: {options['scenario']!r}")
-        chains = np.zeros((n, 2), np.uint32) if self._chains is None else np.array(self._chains)
+        chains = np.zeros((n, 2), np.uint32) if self._chains is None else self._chains.copy()
         for i, s in enumerate(seeds):
             if not mask[i]:
                 continue
@@ -292,15 +150,19 @@ class FlexPPMVectorEnv(VectorEnv):
                 chains[i] = np.asarray(jax_key(s))
             elif self._chains is None:
                 chains[i] = np.asarray(jax_key(int(self.np_random.integers(2**31))))
-        host = self._reset_masked(mask, scenario, chains)
+        self._chains = chains
+        host = self._reset_masked(mask, scenario)
         self._needs_reset = np.zeros(n, bool)
         self._started = True
-        lay = self._single.host
-        obs = np.ascontiguousarray(host[lay.obs].T, dtype=np.float32)
-        scalars = host[lay.scalars]
+        lay = self._layout
+        obs = np.ascontiguousarray(host[:, lay.obs], dtype=np.float32)
         ones = np.ones(n, bool)
-        info = {"t": scalars[0].copy(), "_t": ones, "since_stop": scalars[1].copy(),
-                "_since_stop": ones.copy()}  # fmt: skip
+        info = {
+            "t": host[:, lay.scalar("t")].copy(),
+            "_t": ones,
+            "since_stop": host[:, lay.scalar("since_stop")].copy(),
+            "_since_stop": ones.copy(),
+        }
         return obs, info
 
     def step(
@@ -325,43 +187,35 @@ class FlexPPMVectorEnv(VectorEnv):
                     f"{list(zip(rows.tolist(), cols.tolist(), strict=True))} (actions must be "
                     "finite; values outside [-1, 1] are clipped)"
                 )
-        prog = self.program
-        call = prog.step_shared if self._lockstep else prog.step_gathered
-        # Actions batch-last, as everything in the step (a transpose here is one pass over
-        # N·n_act floats; in the step every kernel reading them would transpose).
-        at = np.ascontiguousarray(a.T)
-        self._carry, host = call(self._small, self._rows, self._episodes, self._carry, at)
-        self._steps += 1
-        host = _fetch(host)  # (H, N), read-only: rows are contiguous per quantity
-        lay = self._single.host
+            a = np.where(np.isfinite(a), a, 0.0).astype(np.float32)
+        self._floats, self._ints, host = self.program.step(self._pool, self._floats, self._ints, a)
+        host = np.array(host)  # (N, H), one copy: reward and the info arrays are views of it
+        lay = self._layout
         same_step = self.autoreset_mode == AutoresetMode.SAME_STEP
         if not same_step and mask.any():
             # NEXT_STEP: these environments return their reset (reward 0, no flags, the
             # reset's info) instead of the step they took from their ended state.
             reset = self._reset_masked(mask, np.full(n, -1, np.int32))
-            host = np.where(mask, reset, host)
-        else:
-            host = host.copy()  # one copy: reward and the info arrays are views of its rows
-        terminated = host[lay.terminated] > 0
-        truncated = host[lay.truncated] > 0
+            host[mask] = reset[mask]
+        terminated = host[:, lay.terminated] > 0
+        truncated = host[:, lay.truncated] > 0
         done = terminated | truncated
-        obs = np.ascontiguousarray(host[lay.obs].T, dtype=np.float32)
-        scalars = host[lay.scalars]
-        reward = host[lay.reward]
+        obs = np.ascontiguousarray(host[:, lay.obs], dtype=np.float32)
+        reward = host[:, lay.reward]
         ones = self._all
         info: dict[str, Any] = {}
-        for j, name in enumerate(("t", "since_stop", "cost", "vib_energy", "w_patch_max")):
-            info[name] = scalars[j]
+        for name in ("t", "since_stop", "cost", "vib_energy", "w_patch_max"):
+            info[name] = host[:, lay.scalar(name)]
             info["_" + name] = ones
-        info["w_probe"] = host[lay.w_probe].T  # (N, L) and (N, n_act): transposed views
+        info["w_probe"] = host[:, lay.w_probe]
         info["_w_probe"] = ones
-        info["v_act"] = host[lay.v_act].T
+        info["v_act"] = host[:, lay.v_act]
         info["_v_act"] = ones
         if terminated.any():
             reasons = np.full(n, None, dtype=object)
             for i in np.flatnonzero(terminated):
-                t, _, _, _, w_max, code, _ = scalars[:, i].tolist()
-                reasons[i] = _reason(int(code), w_max, t)
+                row = dict(zip(SCALAR_INFO, host[i, lay.scalars].tolist(), strict=True))
+                reasons[i] = termination_reason(int(row["divergence"]), row["w_patch_max"], row["t"])
             info["termination_reason"] = reasons
             info["_termination_reason"] = terminated.copy()
         if same_step and done.any():
@@ -371,7 +225,7 @@ class FlexPPMVectorEnv(VectorEnv):
             for i in np.flatnonzero(done):
                 finals[i] = obs[i].copy()
             reset = self._reset_masked(done, np.full(n, -1, np.int32))
-            obs[done] = reset[lay.obs].T[done]
+            obs[done] = reset[done][:, lay.obs]
             info["final_obs"] = finals
             info["_final_obs"] = done.copy()
             info["final_info"] = {
@@ -383,50 +237,35 @@ class FlexPPMVectorEnv(VectorEnv):
             self._needs_reset = done
         return obs, reward, terminated, truncated, info
 
-    def _reset_masked(
-        self, mask: np.ndarray, scenario: np.ndarray, chains: Any = None
-    ) -> np.ndarray:
-        """Reset the environments of `mask` (the compiled `reset`); the reset's host
-        vectors (H, N) of every environment."""
-        chains = self._chains if chains is None else chains
-        out = self.program.reset(
-            self._small, self._rows, self._episodes, self._carry, chains, mask, scenario
-        )
-        self._episodes, self._carry, self._chains, host, scenarios = out
-        self._scenarios = _fetch(scenarios)
-        self._steps[mask] = 0
-        self._lockstep = bool(
-            (self._scenarios == self._scenarios[0]).all() and (self._steps == self._steps[0]).all()
-        )
-        return _fetch(host)
+    def _reset_masked(self, mask: np.ndarray, scenario: np.ndarray) -> np.ndarray:
+        """Reset the environments of `mask` from their key chains; the host arrays (N, H)
+        of a reset of every environment."""
+        chains = self._chains
+        split = np.asarray(jax.vmap(jax.random.split)(jnp.asarray(chains)))  # (N, 2, 2)
+        floats, ints, host = self.program.reset(self._pool, split[:, 1], scenario)
+        keep = jnp.asarray(mask)[:, None]
+        self._floats = jnp.where(keep, floats, self._floats)
+        self._ints = jnp.where(keep, ints, self._ints)
+        self._chains = np.where(mask[:, None], split[:, 0], chains)
+        return np.asarray(host)
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
             logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
         if self._render_env is None:
-            self._render_env = FlexPPMEnv(render_mode="rgb_array", **_config_kwargs(self.config))
-        frames = []
+            kwargs = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(self.config)}
+            self._render_env = FlexPPMEnv(render_mode="rgb_array", **kwargs)
         env = self._render_env
-        single = self._single
-        blank = jnp.zeros(single.size, single.dtype)
+        frames = []
         for i in range(self.num_envs):
-            env._episode = self._episodes[:, i]
-            state = single.dynamic_state(self._episodes[:, i], self._carry[:, i])
-            env._carry = single.with_state(blank, state)
+            env._state = (self._floats[i], self._ints[i])
             frames.append(env.render())
         return tuple(frames)
 
     def state(self) -> F.EnvState:
         """The batched EnvState (leading axis N; privileged: the true plant states)."""
-        single: Program = self._single
-        return jax.vmap(single.dynamic_state, in_axes=(-1, -1))(self._episodes, self._carry)
+        return self.program.unpack(self._floats, self._ints)
 
     def close_extras(self, **kwargs: Any) -> None:
         self._render_env = None
-
-
-def _config_kwargs(config: F.EnvConfig) -> dict[str, Any]:
-    import dataclasses
-
-    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}

@@ -69,9 +69,9 @@ def workload(horizon_s: float = HORIZON_S):
     """Constants, drive (1 s of the paper circle), modal gains and a record function."""
     from flexjax.constants import model_constants
     from flexjax.control.emc import emc_gains
-    from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
     from flexjax.drive import rigid_drive, sample_motion
     from flexjax.params import PlantParams
+    from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
     from flexjax.trajectories import PaperCircle
 
     params = PlantParams()

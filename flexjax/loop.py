@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass
+from flexjax.constants import ModelConstants
 from flexjax.drive import Drive
 from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights, cost_rate
 from flexjax.plant import (
@@ -90,11 +91,12 @@ def white_noise(key: Array, shape: tuple[int, ...], dtype) -> Array:
     return jax.random.normal(key, shape, dtype)
 
 
-def measure(plant: Plant, state: PlantState, t: Array, noise: Array | None = None) -> Measurement:
-    """The measurement of `state` at time `t`: sensor voltages plus `noise` (the
-    sample's σ ε, (3, m); None: noise-free), and the privileged exact rate and modal
-    state."""
-    constants = plant.constants
+def measure(
+    constants: ModelConstants, state: PlantState, t: Array, noise: Array | None = None
+) -> Measurement:
+    """The measurement of `state` at time `t` on the plant `constants`: sensor voltages
+    plus `noise` (the sample's σ ε, (3, m); None: noise-free), and the privileged exact
+    rate and modal state."""
     v_sensor = sensor_voltages(constants, state.q)
     if noise is not None:
         v_sensor = v_sensor + noise
@@ -154,7 +156,7 @@ def control_step(
     Returns the state at the next sample and the `Sample` of this one.
     """
     constants = plant.constants
-    measurement = measure(plant, state.plant, t, noise)
+    measurement = measure(constants, state.plant, t, noise)
     v_cmd, controller_state = controller(controller_params, state.controller, measurement)
     v_cmd = v_cmd.astype(constants.omega.dtype)
     v_act = jnp.clip(v_cmd, -constants.v_saturation, constants.v_saturation)

@@ -12,7 +12,7 @@ One command, no flags needed. It
    velocity (privileged, marked);
 3. tunes EMC by gradient descent through whole trajectories (`flexjax.tuning`, the
    `train.tune` profile sizes: "default", or "quick" with `--quick`) at the same
-   conditions, on training and validation draws of its own (seeds 0 and 1);
+   conditions, on the sampler's training and validation splits (never a test member);
 4. loads the RL agents produced by `python -m train.rl` (`agents/<algo>/model.zip` with
    its `config.json` and `metrics.json` beside it, for every algo present), or, when
    none is present, trains PPO for a short run (`--train-timesteps`);
@@ -65,7 +65,7 @@ RL_ALGOS = ("ppo", "sac", "td3")
 TABLE_KEYS = ("loss", *METRIC_KEYS)
 HIGHER_IS_BETTER = ("reduction_mode1_pct", "reduction_mode2_pct")
 PRIVILEGED_MARK = "†"
-TUNING_SEEDS = (0, 1)  # train, validation (the harness's test seeds start at 1000)
+TUNING_SEED = 0  # of the sampler's train and validation splits (the harness draws the test split)
 
 
 # --------------------------------------------------------------------------- candidates
@@ -77,15 +77,15 @@ def classical_candidates(suite: Any) -> dict[str, Any]:
     import flexjax as fj
     from flexjax.control import modal_feedback, no_control
     from flexjax.control.emc import imsc_gains
-    from flexjax.control.presets import SIMULATION_WEIGHTING, paper_simulation_emc
+    from flexjax.presets import SIMULATION_WEIGHTING, paper_simulation_emc
     from train.harness import Classical
 
     c = suite.nominal
     r_ctrl = suite.config.controlled_modes(c)
     cutoff = suite.config.velocity_cutoff_hz()
     params = suite.params
-    circle = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
-    drive = fj.rigid_drive(circle, c)
+    motion = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
+    drive = fj.rigid_drive(motion, c)
     emc, _ = paper_simulation_emc(c, drive, r_ctrl, SIMULATION_WEIGHTING, "estimated", cutoff)
     emc_ideal, _ = paper_simulation_emc(c, drive, r_ctrl, SIMULATION_WEIGHTING, "ideal", cutoff)
     imsc = imsc_gains(c, r_ctrl, SIMULATION_WEIGHTING, "estimated", cutoff)
@@ -104,43 +104,15 @@ def classical_candidates(suite: Any) -> dict[str, Any]:
 def tune_emc(
     suite: Any, start: Any, profile_name: str = "default", log: Callable[[str], None] = print
 ) -> tuple[Any, dict[str, Any]]:
-    """EMC tuned from `start` (ModalGains at the suite's conditions) with Adam on the
-    robust loss of `flexjax.tuning`: `train.tune`'s profile sizes, training and
-    validation draws from `TUNING_SEEDS`, plant tolerances `PlantTolerances()`. Returns
-    the gains and a JSON-able summary of the run."""
-    from flexjax.tuning import (
-        EMCTuning,
-        OptimizerConfig,
-        PlantTolerances,
-        ScenarioMix,
-        build_batch,
-        draw_plants,
-        make_loss,
-        optimize,
-        sample_trajectories,
-    )
-    from train.tune import PROFILES
+    """EMC tuned from `start` (ModalGains at the suite's conditions) by `train.tune`'s
+    tuning (`build_batches`, `tune_gains`): the profile's sizes, the sampler's training and
+    validation splits with seed `TUNING_SEED`, MODEL.md §5's plant spread. Returns the
+    gains and a JSON-able summary of the run."""
+    from flexjax.tuning import EMCTuning, OptimizerConfig
+    from train.tune import PROFILES, build_batches, tune_gains
 
     profile = PROFILES[profile_name]
-    c = suite.nominal
-    mix = ScenarioMix(rest_s=profile.rest_s)
-    batches = {}
-    sizes = {
-        "train": (TUNING_SEEDS[0], profile.train_scenarios, profile.train_plants),
-        "validation": (TUNING_SEEDS[1], profile.validation_scenarios, profile.validation_plants),
-    }
-    for name, (seed, n_scenarios, n_plants) in sizes.items():
-        trajectories = sample_trajectories(
-            seed, n_scenarios, profile.horizon_s, mix, include_paper_circle=name == "train"
-        )
-        plants = draw_plants(c, jax.random.key(seed), n_plants, PlantTolerances())
-        batches[name], _ = build_batch(
-            suite.params.geometry, c, trajectories, plants, seed, profile.horizon_s, mix
-        )
-    parametrisation = EMCTuning()
-    loss = make_loss(parametrisation, start, suite.config.weights, profile.checkpoint_every)
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
-    forward = jax.jit(loss)
+    batches, _, _, hashes = build_batches(profile, TUNING_SEED, suite.params, suite.nominal)
     config = OptimizerConfig(
         steps=profile.steps,
         learning_rate=profile.learning_rate,
@@ -152,15 +124,14 @@ def tune_emc(
         f"{batches['validation'].size} validation, {config.steps} steps"
     )
     t0 = time.perf_counter()
-    result = optimize(
-        lambda p: value_and_grad(p, batches["train"]),
-        parametrisation.init(start),
-        config,
-        validate=lambda p: forward(p, batches["validation"]),
+    parametrisation = EMCTuning()
+    tuned, result = tune_gains(
+        profile, batches, start, parametrisation, suite.config.weights, config
     )
     summary = {
         "profile": profile_name,
-        "seeds": list(TUNING_SEEDS),
+        "seed": TUNING_SEED,
+        "trajectory_hashes": {k: v for k, v in hashes.items() if k != "test"},
         **result.summary(),
         "seconds": time.perf_counter() - t0,
         "gains": parametrisation.describe(result.params),
@@ -170,7 +141,7 @@ def tune_emc(
         f"{result.initial_validation:.4g} → {result.best_validation:.4g} "
         f"({summary['seconds']:.0f} s, {result.stopped})"
     )
-    return parametrisation.gains(result.params, start), summary
+    return tuned, summary
 
 
 def _agent_dirs(root: Path) -> dict[str, Path]:
@@ -460,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--train-timesteps", type=int, default=None, help="short run when no agent")
     p.add_argument("--noise", type=float, default=0.0, help="sensor noise σ (V) for everyone")
-    p.add_argument("--seed", type=int, default=1000, help="test seed (≥ 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the test split's members")
     p.add_argument("--devices", type=int, default=None, help="shard classical rollouts")
     p.add_argument("--no-tune", action="store_true", help="skip tuned EMC")
     p.add_argument("--no-rl", action="store_true", help="skip the RL agents")

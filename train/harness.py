@@ -1,40 +1,35 @@
-"""The evaluation harness of the RL-vs-EMC benchmark: every controller, the same test.
+"""The one evaluator of the project: every controller, the same members, the same records.
 
-One `Suite` is a fixed set of scenarios on a fixed measurement model (MODEL.md §7):
+A `Suite` is a fixed list of `MemberSet`s on a fixed measurement model (MODEL.md §7):
 
-- sets: "paper_circle" (the paper's trajectory, nominal plant), "random_smooth" and
-  "point_to_point" (held-out trajectories drawn from test seeds ≥ `TEST_SEED`, which
-  training never uses: RL trains on seeds 0 and 1, tuning on 0–2 + 1000·k offsets of its
-  own seed — see `train.rl.RESERVED_SEEDS`), and "perturbed" (the paper circle and
-  random smooth trajectories on plants drawn around the nominal one: robustness; every
-  controller is designed on the nominal plant);
+- "paper_circle" (the paper's trajectory, nominal plant), "random_smooth" and
+  "point_to_point" (trajectories of the test split of `flexjax.trajectories`' sampler,
+  which training never draws), and "perturbed" (the paper circle and random smooth
+  trajectories on plants of `flexjax.randomize.draw`, the project's one plant spread;
+  every controller is designed on the nominal plant);
 - every controller runs at the same control period (1 ms), reads the same sensors with
-  the same white noise σ, estimates modal velocity the same way ("estimated"), in the
-  dtype of JAX's default float (float64 in the benchmark). Privileged candidates (ideal
-  velocity, true modal state) may run beside them, marked.
+  the same white noise, estimates modal velocity the same way ("estimated"), in the
+  dtype of JAX's default float. Privileged candidates (ideal velocity, the true modal
+  state) may run beside them, marked.
 
 Two ways to run a candidate, one record format:
 
-- `Classical`: a `flexjax.control` controller, batched on the JAX plant
-  (`flexjax.rollout_batch`, optionally sharded over a `jax.sharding.Mesh`);
+- `Classical`: a `flexjax.control` law, batched on the plant (`flexjax.rollout_batch`,
+  optionally sharded over a `jax.sharding.Mesh`);
 - `Policy`: any `act(obs (B, n_obs) float32) -> actions (B, n_act)` (an SB3 agent, a
-  zero policy, …) stepped through the environment itself (`envs.functional.step`,
-  vmapped over the set's members, the policy called once per env step on the host).
+  zero policy, …) stepped through the environment (`envs.functional.step`, vmapped over
+  the members, the policy called once per env step on the host).
 
-Both record, per control sample n (the state at the sample, before its period's plant
-steps), q and q̇ (B, N_c, 3, r), the commanded and applied voltages (B, N_c, 3, m). The
-metrics (`flexjax.metrics.rollout_metrics`, MODEL.md §7 keys) and the tuning loss
-(`flexjax.objective.sample_cost` summed over the control samples) are computed from
-these records by the same code for both paths, so a zero policy through the env and
-"no control" through `rollout_batch` score the same to round-off. Choices:
-
-- Spectral reductions use one controller-independent modal estimate for everyone:
-  q̂ = W_s V_s with the nominal modal filter (r_ctrl modes) and the noise-free sensor
-  voltages of the member's plant (an RL agent has no q̂ of its own).
-- References (uncontrolled residual peak, spectral peaks) come from "none" on the same
-  member; "none" is always run first.
-- Sensor noise realisations differ between the two paths (same σ, same whiteness): the
-  env draws its own, `rollout_batch` folds a per-member key with the sample index.
+Both run `flexjax.loop.control_step` and record, per control sample, q and q̇, the
+commanded and applied voltages and the period's cost (the objective summed on the plant
+grid). Both draw member b's sensor noise from the same key (`envs.functional.episode_key`
+of the member's reset key), so a zero policy through the environment and "none" through
+`rollout_batch` give the same records to round-off, noise included. The metrics
+(`flexjax.metrics`) and the loss (Σ of the period costs) come from the records by the
+same code for both paths. Spectral reductions use one controller-independent modal
+estimate for everyone: q̂ = W_s V_s with the nominal modal filter and the noise-free
+sensor voltages of the member's plant; references (uncontrolled residual peak, spectral
+peaks) come from "none" on the same member, which always runs first.
 """
 
 from __future__ import annotations
@@ -51,32 +46,29 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexjax.constants import ModelConstants, model_constants
-from flexjax.control import modal_filter_matrix, no_control
-from flexjax.control.base import Measurement
-from flexjax.drive import sample_motion, rigid_drive
-from flexjax.geometry import HOME_POSE
-from flexjax.metrics import (
-    reference_from_uncontrolled,
-    rollout_metrics,
-    summarize,
-)
-from flexjax.objective import ObjectiveWeights, sample_cost
+from flexjax.control import modal_coordinates, modal_filter_matrix, no_control
+from flexjax.drive import Drive, rigid_drive, sample_motion
+from flexjax.loop import Sample, SensorNoise
+from flexjax.metrics import reference_from_uncontrolled, rollout_metrics, summarize
+from flexjax.objective import ObjectiveWeights
 from flexjax.params import ModalParams, PlantParams
 from flexjax.plant import PlantState, patch_deflection, sensor_voltages
-from flexjax.rollout import Sample, SensorNoise, rollout_batch
-from flexjax.trajectories import PaperCircle, PointToPoint, RandomSmooth
+from flexjax.randomize import DRAWN_LEAVES, PlantSpread, draw, draw_axes
+from flexjax.rollout import rollout_batch
+from flexjax.trajectories import PaperCircle, TrajectoryMix, sample_trajectories, trajectory_hash
 
 __all__ = [
     "SET_NAMES",
-    "TEST_SEED",
     "Candidate",
     "Classical",
+    "Evaluation",
     "HarnessConfig",
+    "MemberSet",
     "Policy",
     "Records",
-    "ScenarioSet",
     "Suite",
     "evaluate",
+    "make_member_set",
     "make_suite",
     "run_classical",
     "run_policy",
@@ -86,21 +78,19 @@ __all__ = [
 
 # Voltage limit of a candidate: none, one value (V), or per set name the members' (B,) values.
 VoltageLimit = float | Mapping[str, np.ndarray] | None
-TEST_SEED = 1000  # held-out draws: random smooth TEST_SEED, p2p +1, perturbed +2, noise +3
 SET_NAMES = ("paper_circle", "random_smooth", "point_to_point", "perturbed")
 NOMINAL_SETS = SET_NAMES[:3]
 
 
 @dataclasses.dataclass(frozen=True)
 class HarnessConfig:
-    """What every candidate shares: timing, plant, measurement model, scenario sets.
+    """What every candidate shares: timing, plant, measurement model, member sets.
 
     `r_ctrl` (None: the modes below the Nyquist frequency 1/(2T), at most 3 — modes 1–2
     at 1 ms) is the size of the metrics' modal estimate and the classical controllers'
     default; `cutoff_hz` (None: min(2 kHz, 0.4/T)) the "estimated" velocity filter's.
-    `perturbation` holds the relative half-widths of the perturbed set's plant draws
-    (keys of `envs.functional.RANDOMIZABLE`, drawn by `randomize_constants`: the
-    environments' own domain randomisation)."""
+    `spread` is the perturbed set's plant spread (`flexjax.randomize.PlantSpread`,
+    MODEL.md §5). The sets are drawn from the test split with `seed`."""
 
     control_period: float = 1e-3
     dt: float = 1e-4
@@ -112,14 +102,9 @@ class HarnessConfig:
     n_random_smooth: int = 8
     n_point_to_point: int = 8
     n_perturbed: int = 8
-    perturbation: tuple[tuple[str, float], ...] = (
-        ("frequency", 0.05),
-        ("damping", 0.2),
-        ("sensor_gain", 0.1),
-        ("actuator_gain", 0.1),
-    )
+    spread: PlantSpread = PlantSpread()
     point_to_point_s: tuple[float, float] = (0.2, 0.3)  # move time, rest
-    seed: int = TEST_SEED
+    seed: int = 0
     weights: ObjectiveWeights = ObjectiveWeights()
 
     def __post_init__(self) -> None:
@@ -129,10 +114,8 @@ class HarnessConfig:
                 raise ValueError(f"{name} must be an integer ≥ 0, got {value!r}")
         if not (isinstance(self.sensor_noise, (int, float)) and 0 <= self.sensor_noise < 1e3):
             raise ValueError(f"sensor_noise must be a σ in volts ≥ 0, got {self.sensor_noise!r}")
-        if self.seed < TEST_SEED:
-            raise ValueError(
-                f"seed={self.seed!r}: test seeds start at {TEST_SEED} (lower ones are training's)"
-            )
+        if not isinstance(self.seed, int):
+            raise ValueError(f"seed must be an integer, got {self.seed!r}")
         self.plant_params()  # validates dt, control_period, r_sim, saturation
 
     def plant_params(self) -> PlantParams:
@@ -155,40 +138,42 @@ class HarnessConfig:
 
 
 @dataclasses.dataclass
-class ScenarioSet:
-    """B members of one timing: trajectories and each member's plant."""
+class MemberSet:
+    """B members of one duration: each a trajectory, a plant and an initial state."""
 
     name: str
     trajectories: list[Any]  # B trajectories
-    constants: ModelConstants  # (B, ...) every leaf
+    constants: ModelConstants  # the drawn leaves (B, ...), the others shared (`draw_axes`)
     perturbed: bool
     motion_end_s: np.ndarray  # (B,)
     n_samples: int  # N_c control samples
+    reset_keys: jax.Array  # (B, 2) each member's env reset key; its noise key follows
+    initial_state: PlantState | None = None  # (B, 3, r); None: at rest
 
     @property
     def size(self) -> int:
         return len(self.trajectories)
 
+    def member(self, b: int) -> ModelConstants:
+        """The plant of member `b`."""
+        return self.constants.replace(
+            **{name: getattr(self.constants, name)[b] for name in DRAWN_LEAVES}
+        )
+
     def member_ids(self) -> list[str]:
         """An id of each member (set, index, trajectory family, duration, and a digest of
-        the trajectory's poses and the member's plant), to check that every candidate saw
-        the same scenarios."""
+        the trajectory's content hash and the member's plant), to check that every
+        candidate saw the same members."""
         out = []
         for b, trajectory in enumerate(self.trajectories):
-            times = jnp.linspace(0.0, float(trajectory.duration), 11)
-            poses = np.asarray(jax.vmap(trajectory.pose)(times), dtype=np.float64)
-            plant = [np.asarray(getattr(self.constants, k)[b], np.float64) for k in _PLANT_LEAVES]
-            digest = hashlib.sha1(np.round(poses, 12).tobytes())
-            for leaf in plant:
+            digest = hashlib.sha1(trajectory_hash(trajectory).encode())
+            for name in DRAWN_LEAVES:
+                leaf = np.asarray(getattr(self.constants, name)[b], np.float64)
                 digest.update(np.round(leaf, 9).tobytes())
-            name = type(trajectory).__name__
-            out.append(
-                f"{self.name}/{b}/{name}/{float(trajectory.duration):.6g}s/{digest.hexdigest()[:12]}"
-            )
+            family = type(trajectory).__name__
+            duration = float(trajectory.duration)
+            out.append(f"{self.name}/{b}/{family}/{duration:.6g}s/{digest.hexdigest()[:12]}")
         return out
-
-
-_PLANT_LEAVES = ("omega", "zeta", "sensor_constant", "actuator_constant")
 
 
 @dataclasses.dataclass
@@ -198,97 +183,98 @@ class Suite:
     config: HarnessConfig
     params: PlantParams
     nominal: ModelConstants
-    sets: list[ScenarioSet]
-    drives: dict[str, Any]  # set name → Drive (B, N, ...)
+    sets: list[MemberSet]
+    drives: dict[str, Drive]  # set name → (B, N, ...)
     modal_filter: np.ndarray  # (3, r_ctrl, m) nominal W_s, for the metrics' q̂
 
     def modal_estimate(self, name: str, records: Records) -> np.ndarray:
         """The metrics' q̂ (B, N_c, 3, r_ctrl) of `records` on set `name`: the nominal modal
         filter applied to the noise-free sensor voltages of each member's plant."""
-        constants = self.set(name).constants
-        filt = jnp.asarray(self.modal_filter)
-        return np.asarray(_deflection_and_estimate(constants, filt, records.q)[1])
+        return np.asarray(_deflection_and_estimate(self.set(name), self.modal_filter, records.q)[1])
 
-    def set(self, name: str) -> ScenarioSet:
+    def set(self, name: str) -> MemberSet:
         for s in self.sets:
             if s.name == name:
                 return s
         raise KeyError(f"no set {name!r}; the suite has {[s.name for s in self.sets]}")
 
 
-def _stack(constants: ModelConstants, n: int) -> ModelConstants:
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), constants)
+def make_member_set(
+    name: str,
+    trajectories: Sequence[Any],
+    plants: ModelConstants,
+    params: PlantParams,
+    perturbed: bool,
+    reset_keys: jax.Array,
+    initial_state: PlantState | None = None,
+) -> tuple[MemberSet, Drive]:
+    """A set of `trajectories` (one duration) on `plants` (drawn leaves (B, ...)), and
+    the drive of each member with its own plant."""
+    motions = [sample_motion(t, params.geometry, params.dt, params.substeps) for t in trajectories]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *motions)
+    drive = jax.jit(jax.vmap(rigid_drive, in_axes=(0, draw_axes(plants))))(stacked, plants)
+    members = MemberSet(
+        name=name,
+        trajectories=list(trajectories),
+        constants=plants,
+        perturbed=perturbed,
+        motion_end_s=np.asarray([float(t.motion_time) for t in trajectories]),
+        n_samples=motions[0].since_stop.shape[0] // params.substeps,
+        reset_keys=reset_keys,
+        initial_state=initial_state,
+    )
+    return members, drive
+
+
+def _broadcast_plants(nominal: ModelConstants, n: int) -> ModelConstants:
+    return nominal.replace(
+        **{k: jnp.broadcast_to(getattr(nominal, k), (n, *getattr(nominal, k).shape))
+           for k in DRAWN_LEAVES}
+    )  # fmt: skip
 
 
 def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
-    """The scenario sets of `config` (deterministic in its seed)."""
-    from envs.functional import RANDOMIZABLE, randomize_constants
-
+    """The member sets of `config` (deterministic in its seed)."""
     params = config.plant_params()
     dtype = jnp.result_type(float)
     nominal = model_constants(params, dtype=dtype)
     circle = PaperCircle()
-    keys = jax.random.split(jax.random.PRNGKey(config.seed), max(config.n_random_smooth, 1))
     # Random smooth members share the paper circle's timing (motion 1.001 s, rest 0.3 s),
     # so that the perturbed set can mix both in one batch.
-    smooth = [
-        RandomSmooth.sample(k, motion_time=circle.motion_time, rest=circle.rest, dtype=dtype)
-        for k in keys[: config.n_random_smooth]
-    ]
-    rng = np.random.default_rng(config.seed + 1)
-    home = np.asarray(HOME_POSE)
-    box = np.array([0.012, 0.012, math.radians(2.0)])
+    smooth = sample_trajectories(
+        "test", config.seed, config.n_random_smooth, circle.duration,
+        TrajectoryMix.only("random_smooth", rest_s=circle.rest), dtype=dtype,
+    )  # fmt: skip
     move, rest = config.point_to_point_s
-    p2p = [
-        PointToPoint(
-            start=jnp.asarray(home + rng.uniform(-1, 1, 3) * box, dtype),
-            end=jnp.asarray(home + rng.uniform(-1, 1, 3) * box, dtype),
-            move_time=move,
-            rest=rest,
-        )
-        for _ in range(config.n_point_to_point)
-    ]
-    spreads = dict(config.perturbation)
-    unknown = set(spreads) - set(RANDOMIZABLE)
-    if unknown:
-        raise ValueError(f"cannot perturb {sorted(unknown)}; choose among {RANDOMIZABLE}")
-    spread = jnp.asarray([float(spreads.get(k, 0.0)) for k in RANDOMIZABLE], dtype)
+    p2p = sample_trajectories(
+        "test", config.seed, config.n_point_to_point, move + rest,
+        TrajectoryMix.only("point_to_point", rest_s=rest, p2p_move_s=(move, move)), dtype=dtype,
+    )  # fmt: skip
     perturbed_traj = [circle, *smooth][: config.n_perturbed]
     perturbed_traj += [circle] * (config.n_perturbed - len(perturbed_traj))
-    plant_keys = jax.random.split(jax.random.PRNGKey(config.seed + 2), max(config.n_perturbed, 1))
-    drawn = [randomize_constants(nominal, k, spread) for k in plant_keys[: config.n_perturbed]]
-
+    plant_key = jax.random.fold_in(jax.random.key(config.seed), 2)
+    plant_keys = jax.random.split(plant_key, max(config.n_perturbed, 1))[: config.n_perturbed]
+    drawn = jax.vmap(lambda k: draw(k, nominal, config.spread))(plant_keys)
+    drawn = nominal.replace(**{k: getattr(drawn, k) for k in DRAWN_LEAVES})
     groups = [
         ("paper_circle", [circle], None),
         ("random_smooth", smooth, None),
         ("point_to_point", p2p, None),
         ("perturbed", perturbed_traj, drawn),
     ]
+    reset_root = jax.random.PRNGKey(config.seed + 3)
     sets, drives = [], {}
-    for name, trajectories, plants in groups:
+    for index, (name, trajectories, plants) in enumerate(groups):
         if not trajectories:
             continue
         n = len(trajectories)
-        constants = (
-            _stack(nominal, n) if plants is None else jax.tree.map(lambda *x: jnp.stack(x), *plants)
+        perturbed = plants is not None
+        plants = _broadcast_plants(nominal, n) if plants is None else plants
+        keys = jax.random.split(jax.random.fold_in(reset_root, index), n)
+        members, drives[name] = make_member_set(
+            name, trajectories, plants, params, perturbed, keys
         )
-        scenarios = [
-            sample_motion(t, params.geometry, params.dt, params.substeps, dtype=dtype)
-            for t in trajectories
-        ]
-        stacked = jax.tree.map(lambda *x: jnp.stack(x), *scenarios)
-        drives[name] = jax.jit(jax.vmap(rigid_drive))(stacked, constants)
-        n_samples = scenarios[0].since_stop.shape[0] // params.substeps
-        sets.append(
-            ScenarioSet(
-                name=name,
-                trajectories=list(trajectories),
-                constants=constants,
-                perturbed=plants is not None,
-                motion_end_s=np.asarray([float(t.motion_time) for t in trajectories]),
-                n_samples=n_samples,
-            )
-        )
+        sets.append(members)
     r_ctrl = config.controlled_modes(nominal)
     return Suite(
         config=config,
@@ -325,7 +311,7 @@ class Policy:
     `act(obs)` maps (B, n_obs) float32 observations to (B, n_act) actions in [−1, 1];
     `reset()` (optional) is called before each set. `env_kwargs` are the environment's
     constructor arguments the policy was trained with (action scale, history, reward
-    weights, …); the suite's timing, plant, noise and scenarios override theirs, and a
+    weights, …); the suite's timing, plant, noise and members override theirs, and a
     different control period is refused. `voltage_limit` (V) clips the applied voltage
     to ±limit (an equal-voltage comparison; as `Classical`'s)."""
 
@@ -339,7 +325,7 @@ class Policy:
 Candidate = Classical | Policy
 
 
-def _member_limits(limit: VoltageLimit, s: ScenarioSet) -> np.ndarray | None:
+def _member_limits(limit: VoltageLimit, s: MemberSet) -> np.ndarray | None:
     """(B,) voltage limits of the members of `s`, or None."""
     if limit is None:
         return None
@@ -361,19 +347,25 @@ def zero_policy(n_actions: int = 9) -> Policy:
 
 @dataclasses.dataclass
 class Records:
-    """Per control sample n of each member: the state at the sample and the voltages
-    held over its period."""
+    """Per control sample n of each member: the state at the sample, the voltages held
+    over its period and the period's cost (the objective on the plant grid)."""
 
     q: np.ndarray  # (B, N_c, 3, r)
     q_dot: np.ndarray  # (B, N_c, 3, r)
     v_cmd: np.ndarray  # (B, N_c, 3, m) commanded
     v_act: np.ndarray  # (B, N_c, 3, m) applied (after saturation or the voltage limit)
+    cost: np.ndarray  # (B, N_c)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Record:
-    def __call__(self, constants: ModelConstants, sample: Sample):
-        return sample.state.q, sample.state.q_dot, sample.v_cmd, sample.v_act
+def _record(constants: ModelConstants, sample: Sample) -> tuple:
+    return sample.state.q, sample.state.q_dot, sample.v_cmd, sample.v_act, sample.cost
+
+
+def noise_keys(s: MemberSet) -> jax.Array:
+    """The members' sensor-noise keys: those of the episodes their reset keys start."""
+    from envs.functional import episode_key
+
+    return jax.vmap(episode_key)(s.reset_keys)
 
 
 def _pad(tree: Any, size: int, multiple: int) -> Any:
@@ -383,12 +375,19 @@ def _pad(tree: Any, size: int, multiple: int) -> Any:
     return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]), tree)
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "mesh"))
-def _classical(controller, constants, drive, params, state, noise, mesh=None):
-    batched = ("constants", "drive") if noise is None else ("constants", "drive", "noise")
+@functools.partial(jax.jit, static_argnames=("controller", "weights", "mesh"))
+def _classical(controller, weights, constants, drive, params, state, initial, noise, mesh=None):
+    axes = draw_axes(constants)
+    if constants.v_saturation.ndim:  # a voltage limit per member
+        axes = axes.replace(v_saturation=0)
+    in_axes = {"constants": axes, "drive": 0}
+    if initial is not None:
+        in_axes["initial_state"] = 0
+    if noise is not None:
+        in_axes["noise"] = 0
     result = rollout_batch(
-        constants, drive, controller, params, state, None, _Record(),
-        batched=batched, noise=noise, mesh=mesh,
+        constants, drive, controller, params, state, initial, _record,
+        in_axes=in_axes, weights=weights, noise=noise, mesh=mesh,
     )  # fmt: skip
     return result.recorded
 
@@ -396,38 +395,41 @@ def _classical(controller, constants, drive, params, state, noise, mesh=None):
 def run_classical(
     suite: Suite, name: str, candidate: Classical, mesh: jax.sharding.Mesh | None = None
 ) -> Records:
-    """Records of `candidate` on set `name`, batched on the JAX plant (sharded over the
-    mesh's "batch" axis when given; the set is padded to a multiple of its size)."""
+    """Records of `candidate` on set `name`, batched on the plant (sharded over the mesh's
+    "batch" axis when given; the set is padded to a multiple of its size)."""
     s = suite.set(name)
     constants = s.constants
     limit = _member_limits(candidate.voltage_limit, s)
     if limit is not None:
         limit = jnp.asarray(limit, constants.v_saturation.dtype)
-        constants = constants.replace(v_saturation=jnp.minimum(constants.v_saturation, limit))
+        saturation = jnp.minimum(constants.v_saturation, limit)
+        constants = constants.replace(v_saturation=saturation)
     noise = None
     sigma = suite.config.sensor_noise
     if sigma > 0:
-        keys = jax.random.split(jax.random.PRNGKey(suite.config.seed + 3), s.size)
-        noise = SensorNoise(sigma=jnp.full((s.size,), sigma, constants.omega.dtype), key=keys)
-    inputs = (constants, suite.drives[name], noise)
+        sigmas = jnp.full((s.size,), sigma, constants.omega.dtype)
+        noise = SensorNoise(sigma=sigmas, key=noise_keys(s))
+    inputs = (constants, suite.drives[name], s.initial_state, noise)
     if mesh is not None:
         inputs = _pad(inputs, s.size, mesh.devices.size)  # whole shards
+    constants, drive, initial, noise = inputs
     recorded = _classical(
-        candidate.controller, inputs[0], inputs[1], candidate.params, candidate.state, inputs[2],
-        mesh=mesh,
+        candidate.controller, suite.config.weights, constants, drive, candidate.params,
+        candidate.state, initial, noise, mesh=mesh,
     )  # fmt: skip
-    q, q_dot, v_cmd, v_act = (np.asarray(x)[: s.size] for x in recorded)
-    return Records(q=q, q_dot=q_dot, v_cmd=v_cmd, v_act=v_act)
+    q, q_dot, v_cmd, v_act, cost = (np.asarray(x)[: s.size] for x in recorded)
+    return Records(q=q, q_dot=q_dot, v_cmd=v_cmd, v_act=v_act, cost=cost)
 
 
 # Constructor arguments of the environment that the suite fixes (the policy's are overridden).
 _SUITE_ENV_KEYS = (
-    "scenario", "scenario_options", "scenario_pool", "scenario_seed", "randomize", "links",
-    "dt", "r_sim", "saturation", "sensor_noise", "control_period",
+    "scenario", "scenario_options", "scenario_pool", "scenario_seed", "scenario_split",
+    "randomize", "links", "dt", "r_sim", "saturation", "sensor_noise", "control_period",
+    "reward_weights",
 )  # fmt: skip
 
 
-def _env_params(suite: Suite, s: ScenarioSet, env_kwargs: Mapping[str, Any]):
+def _env_params(suite: Suite, s: MemberSet, env_kwargs: Mapping[str, Any]):
     from envs.functional import EnvConfig
 
     period = env_kwargs.get("control_period", suite.config.control_period)
@@ -448,9 +450,10 @@ def _env_params(suite: Suite, s: ScenarioSet, env_kwargs: Mapping[str, Any]):
         saturation=suite.config.saturation,
         sensor_noise=suite.config.sensor_noise,
         control_period=suite.config.control_period,
-        # A perturbed set needs the pool that integrates each plant's own forcing; the
-        # drawn plants themselves replace the env's at reset (below).
-        randomize=dict(suite.config.perturbation) if s.perturbed else None,
+        reward_weights=suite.config.weights,
+        # A perturbed set needs the pool of plant-free forcing, which each episode
+        # integrates with its own plant; the members' plants replace the drawn ones.
+        randomize=dataclasses.asdict(suite.config.spread) if s.perturbed else None,
     )
     params, _ = config.build()
     return params
@@ -462,20 +465,22 @@ def run_policy(suite: Suite, name: str, candidate: Policy) -> Records:
     from envs import functional as F
 
     s = suite.set(name)
+    if s.initial_state is not None:
+        raise ValueError(f"set {name!r} starts from disturbed states: policies start at rest")
     params = _env_params(suite, s, candidate.env_kwargs)
     if params.n_steps != s.n_samples:
         raise AssertionError(f"env episode {params.n_steps} ≠ set's {s.n_samples} samples")
-    base = jax.random.PRNGKey(suite.config.seed + 3)
-    keys = jax.random.split(base, s.size)
     index = jnp.arange(s.size)
-    obs, states = jax.vmap(F.reset, in_axes=(0, None, 0))(keys, params, index)
-    states = states.replace(plant=jax.vmap(F.episode_plant)(s.constants))
+    obs, states = jax.vmap(F.reset, in_axes=(0, None, 0))(s.reset_keys, params, index)
+    if s.perturbed:
+        plants = jax.vmap(F.EpisodePlant.of, in_axes=(draw_axes(s.constants),))(s.constants)
+        states = states.replace(plant=plants)
     scale = float(params.action_scale)
     limit = _member_limits(candidate.voltage_limit, s)
     bound = 1.0 if limit is None else np.minimum(1.0, limit / scale)[:, None]  # (B, 1)
     if candidate.reset is not None:
         candidate.reset()
-    q, q_dot, v_cmd, v_act = [], [], [], []
+    q, q_dot, v_cmd, v_act, cost = [], [], [], [], []
     obs = np.asarray(obs)
     for n in range(s.n_samples):
         action = np.asarray(candidate.act(obs), dtype=np.float32)
@@ -491,8 +496,9 @@ def run_policy(suite: Suite, name: str, candidate: Policy) -> Records:
         q.append(states.plant_state.q)
         q_dot.append(states.plant_state.q_dot)
         v_cmd.append(commanded)
-        obs, states, v = _policy_step(keys, states, applied, np.int32(n), params)
-        v_act.append(v)
+        obs, states, info = _policy_step(states, applied, params)
+        v_act.append(info["v_act"])
+        cost.append(info["cost"])
         obs = np.asarray(obs)
     shape = (s.size, s.n_samples, 3, -1)
     stack = lambda xs: np.moveaxis(np.asarray(jnp.stack(xs)), 0, 1)  # noqa: E731
@@ -501,75 +507,60 @@ def run_policy(suite: Suite, name: str, candidate: Policy) -> Records:
         q_dot=stack(q_dot),
         v_cmd=(np.moveaxis(np.stack(v_cmd), 0, 1) * scale).reshape(shape),
         v_act=stack(v_act).reshape(shape),
+        cost=stack(cost),
     )
 
 
 @jax.jit
-def _policy_step(keys, states, actions, n, params):
-    """One env step of every member (params is a pytree argument: one compilation per
-    environment configuration, shared by all policies)."""
+def _policy_step(states, actions, params):
+    """One env step of every member, each drawing the noise of its new sample from
+    fold_in(episode key, n + 1) as the Gymnasium classes do (params is a pytree argument:
+    one compilation per environment configuration, shared by all policies)."""
     from envs import functional as F
 
-    step_keys = jax.vmap(lambda k: jax.random.fold_in(k, n))(keys)
-    obs, states, _, _, _, info = jax.vmap(F.step, in_axes=(0, 0, 0, None))(
-        step_keys, states, actions, params
-    )
-    return obs, states, info["v_act"]
+    def one(state, action):
+        key = jax.random.fold_in(state.key, state.step + 1)
+        obs, state, _, _, _, info = F.step(key, state, action, params)
+        return obs, state, info
+
+    return jax.vmap(one)(states, actions)
 
 
 # ---------------------------------------------------------------------------------------
 # metrics
 
 
-@functools.partial(jax.jit, static_argnames=("weights",))
-def _losses(weights, constants, q, q_dot, v_cmd, v_act, since_stop):
-    """Σ_n sample_cost of each member: (B,), from records (B, N_c, ...)."""
-
-    def member(c, q, q_dot, v_cmd, v_act, since_stop):
-        def one(q, q_dot, v_cmd, v_act, since):
-            state = PlantState(q=q, q_dot=q_dot)
-            zero = jnp.zeros((), q.dtype)
-            m = Measurement(t=zero, v_sensor=v_act, v_sensor_rate=v_act, q=q, q_dot=q_dot)
-            return sample_cost(weights, c, Sample(state, m, v_cmd, v_act, None, since))
-
-        return jnp.sum(jax.vmap(one)(q, q_dot, v_cmd, v_act, since_stop))
-
-    return jax.vmap(member)(constants, q, q_dot, v_cmd, v_act, since_stop)
-
-
 @jax.jit
-def _deflection_and_estimate(constants, modal_filter, q):
-    """Patch deflections (B, N, 3, m) and the metrics' modal estimate q̂ (B, N, 3, r_ctrl)."""
+def _estimate(constants, modal_filter, q):
+    """Patch deflections (N, 3, m) and q̂ (N, 3, r_ctrl) of one member's records."""
+    w = jax.vmap(lambda x: patch_deflection(constants, x))(q)
+    v = jax.vmap(lambda x: sensor_voltages(constants, x))(q)
+    return w, modal_coordinates(modal_filter, v)
 
-    def member(c, q):
-        w = jax.vmap(lambda x: patch_deflection(c, x))(q)
-        v = jax.vmap(lambda x: sensor_voltages(c, x))(q)
-        return w, jnp.einsum("lkm,nlm->nlk", modal_filter, v)
 
-    return jax.vmap(member)(constants, q)
+def _deflection_and_estimate(s: MemberSet, modal_filter, q) -> tuple[np.ndarray, np.ndarray]:
+    """Patch deflections (B, N, 3, m) and the metrics' q̂ (B, N, 3, r_ctrl) of `q`
+    (B, N, 3, r)."""
+    filt = jnp.asarray(modal_filter)
+    parts = [_estimate(s.member(b), filt, jnp.asarray(q[b])) for b in range(s.size)]
+    return tuple(np.stack([np.asarray(p[i]) for p in parts]) for i in range(2))
 
 
 def set_metrics(
     suite: Suite, name: str, records: Records, reference: Records | None = None
 ) -> list[dict[str, Any]]:
-    """MODEL.md §7 metrics and "loss" of each member of set `name`; `reference` is the
-    uncontrolled records of the same set (None: `records` are the uncontrolled run)."""
+    """MODEL.md §7 metrics and "loss" (Σ of the period costs) of each member of set
+    `name`; `reference` is the uncontrolled records of the same set (None: `records` are
+    the uncontrolled run)."""
     s = suite.set(name)
     reference = records if reference is None else reference
     period = suite.params.control_period
     t = np.arange(s.n_samples) * period
     probe = np.asarray(suite.nominal.probe_shapes)
     omega = np.asarray(s.constants.omega)
-    filt = jnp.asarray(suite.modal_filter)
-    w_patch, q_hat = (np.asarray(x) for x in _deflection_and_estimate(s.constants, filt, records.q))
-    _, q_hat_ref = (np.asarray(x) for x in _deflection_and_estimate(s.constants, filt, reference.q))
-    since = jnp.asarray(t[None, :] - s.motion_end_s[:, None])
-    losses = np.asarray(
-        _losses(
-            suite.config.weights, s.constants, jnp.asarray(records.q), jnp.asarray(records.q_dot),
-            jnp.asarray(records.v_cmd), jnp.asarray(records.v_act), since,
-        )
-    )  # fmt: skip
+    w_patch, q_hat = _deflection_and_estimate(s, suite.modal_filter, records.q)
+    _, q_hat_ref = _deflection_and_estimate(s, suite.modal_filter, reference.q)
+    losses = np.sum(records.cost, axis=-1)
     out = []
     for b in range(s.size):
         freqs = omega[b, :, :2] / (2 * math.pi)

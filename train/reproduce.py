@@ -39,17 +39,17 @@ from typing import Any
 
 import jax
 import numpy as np
-
-import flexjax as fj
-from flexjax.control import make_controller, no_control
-from flexjax.control.lqr import lqr_gains
-from flexjax.control.poles import modal_state_matrix, mode_damping
 from flexjax.control.presets import (
     EXPERIMENT_GAINS,
     PAPER_RATIOS,
     SIMULATION_WEIGHTING,
     paper_simulation_emc,
 )
+
+import flexjax as fj
+from flexjax.control import make_controller, no_control
+from flexjax.control.lqr import lqr_gains
+from flexjax.control.poles import modal_state_matrix, mode_damping
 from flexjax.metrics import (
     amplitude_spectrum,
     probe_deflection,

@@ -6,87 +6,26 @@
 
 The agents act on all three links (9 PZT actuators, action × 20 V) from the 32-value
 observation, through the native vector environment and its SB3 adapter
-(`envs.sb3.FlexPPMSB3VecEnv`: one compiled JAX call steps every environment); torch runs
-on the CPU with one thread (the JAX plant is not the bottleneck: ~50k env steps/s, while
-the agents' own updates run at a few thousand).
-
-Scenarios. Training episodes draw from a pool of `random-smooth` trajectories picked by
-`TRAIN_SEED`; the `EvalCallback` scores the deterministic policy on a held-out pool
-picked by `VALIDATION_SEED`, one episode per pool member (environment i always starts
-member i, so every evaluation, and the zero-action baseline, sees the same episodes).
-`RESERVED_SEEDS` lists both, so test sets (seeds ≥ 1000) can assert they are disjoint.
-No domain randomisation by default (`--randomize` adds a mild one): the budget is small
-and the learning signal already weak; a harness can still score a policy under spread.
-
-Choices (an episode is 1300 env steps at 1 ms; the reward is −cost of
-`flexjax.objective`). Measured on this machine, not assumed:
-
-- Whole episodes per PPO rollout. The vector environments start together and all
-  episodes last 1300 steps, so they stay in lockstep: with 512-step rollouts every
-  update saw one window of the episode (only motion, or only rest) and PPO made the
-  held-out return *worse* than no control within 0.5M steps, whatever the learning
-  rate, λ or action std. With `n_steps` = 1300 each update sees every phase of 16
-  episodes and the held-out return improves (−5 % cost after 0.7–1.2M steps).
-- Reward scale. Episode returns are about −0.13 (per step ~1e−4), almost all of it
-  forced vibration while the platform moves; the paper's EMC improves on no control by
-  3 %. Such rewards would leave value targets tiny next to the networks' initial
-  outputs, so `VecNormalize` divides rewards by a running std of the discounted return
-  (γ as the agent's; not centred), and normalises observations (sensor volts, phase
-  and accelerations differ by orders of magnitude). Evaluations report raw returns.
-- γ = 0.99: a 100-step (0.1 s) horizon, ~10 mode-1 periods and the residual settling
-  time; GAE λ = 0.95 (λ = 1 gave noisier, not better, updates).
-- Small actions. Zero action is no control and EMC needs under half a volt, while white
-  voltage noise excites the links: 0.4 V of noise costs +17 %, 1 V doubles the cost, and
-  20 V (a unit std) would drown every signal. PPO's std starts at e^−3 ≈ 0.05 (1 V; 0.02
-  learnt nothing in 0.7M steps) with a near-zero mean (SB3's 0.01-gain output layer), so
-  the initial deterministic policy is nearly no control. A smaller `action_scale`
-  (2 V, 5 V) made learning slower, not better: the volts are kept at 20.
-- PPO: 16 envs × 1300 steps per rollout (20 800 samples), 10 epochs of 1300-sample
-  minibatches, lr 3e−4 falling linearly to 0 (the late updates settle instead of
-  drifting), clip 0.2, 64-64 tanh networks (separate policy and value), no entropy
-  bonus; no `target_kl` (SB3 stops the value epochs with the policy's, and the critic
-  then lags).
-- SAC / TD3: 8 envs, 128-128 networks (small enough to commit), 200k-transition replay,
-  batch 256, 2 gradient steps per vector step (one per 4 transitions, for CPU time), lr
-  3e−4, no warm-up (`learning_starts` = 0: SB3's warm-up acts uniformly in [−1, 1],
-  ±20 V). Their actor's output layer is shrunk at initialisation (near-zero actions;
-  SAC's std 0.05); TD3 explores with σ = 0.05 and smooths targets with σ = 0.05 (clip
-  0.1); SAC's target entropy is its initial policy's (std 0.05 per action), temperature
-  from 0.01. They run, but do not learn this task in the budget: after 60–100k steps
-  both act with volts the critic wrongly favours (held-out returns −0.4 to −5 against
-  −0.13 for no control); the actor follows the gradient of a critic that cannot yet
-  resolve costs of ~1e−5 per volt-step.
-
-Profiles (`PROFILES`): the default trains PPO for 60 rollouts (1.248M steps: 2.5 min at
-10k steps/s on 2 idle CPU cores, 4–7 min at the 3–5k steps/s of a shared machine); its
-held-out cost ends 3.5 % below no control (best 4.8 %, at 0.83M steps; paper EMC: 3.0 %).
-Longer is not better at this learning rate: 150 rollouts (3.12M steps, 11 min) peaked at
-0.73M steps (−5.0 %) and ended at −1.7 %, and 32 envs per rollout never beat no control.
-(Choices were made on the held-out validation pool, one seed each: treat the differences
-as indicative.) SAC/TD3 default to 150k steps (~400 steps/s). `--quick` (CI) trains 2048
-steps (1024 off-policy) with 4 envs and 256-step rollouts and evaluates 2 held-out
-episodes: about a minute including compilation.
+(`envs.sb3.FlexPPMSB3VecEnv`). Training episodes draw from a pool of random-smooth
+trajectories of the sampler's "train" split (`TRAIN_POOL`); the `EvalCallback` scores
+the deterministic policy on a pool of its "validation" split (`VALIDATION_POOL`), one
+episode per pool member. Rewards are normalised by `VecNormalize` (observations too);
+evaluations report raw returns. The hyperparameters (`PROFILES`) and the measurements
+behind them are in `docs/rl.md`.
 
 Run directory (`--out`, default `results/rl/<algo>/`): `model.zip` (final),
 `vecnormalize.pkl`, `best_model.zip` and `best_vecnormalize.pkl` (best evaluation, with
 the statistics it was scored with), `config.json` (algo, seed, timesteps, profile,
 hyperparameters, the env kwargs, versions), `metrics.json` (final and best held-out mean
 return, the zero-action return on the same episodes, wall time, steps/s),
-`evaluations.npz`, `checkpoints/` (model and statistics every `checkpoint_freq` steps;
-off-policy runs keep the newest replay buffer), `tb/` (TensorBoard) and, off-policy,
+`evaluations.npz`, `checkpoints/`, `tb/` (TensorBoard) and, off-policy,
 `replay_buffer.pkl`. JSON files are written atomically. `--export DIR` copies the files
-an agent needs (`AGENT_FILES`, no checkpoints, logs or replay buffer) to DIR, e.g.
-`agents/ppo/`.
-
-`--resume PATH` (a run directory or a checkpoint `.zip`) continues that run: its step
-count goes on (`reset_num_timesteps=False`) up to `--timesteps` in total, with its
-VecNormalize statistics (and replay buffer, where saved) and its env kwargs.
+an agent needs (`AGENT_FILES`) to DIR, e.g. `agents/ppo/`. `--resume PATH` (a run
+directory or a checkpoint `.zip`) continues that run up to `--timesteps` in total.
 
 Python API: `train(...) -> run dir`; `load_policy(run_dir, which) -> LoadedPolicy` whose
-`act(obs)` is the deterministic action with the saved observation normalisation.
-`LoadedPolicy.env_kwargs` holds the training env's `FlexPPMEnv` kwargs, scenario keys
-(`scenario`, `scenario_seed`, `scenario_pool`, `randomize`) included; override those to
-evaluate elsewhere.
+`act(obs)` is the deterministic action with the saved observation normalisation, and
+whose `env_kwargs` are the training env's `FlexPPMEnv` kwargs.
 """
 
 from __future__ import annotations
@@ -113,9 +52,8 @@ __all__ = [
     "ALGOS",
     "ENV_ID",
     "PROFILES",
-    "RESERVED_SEEDS",
-    "TRAIN_SEED",
-    "VALIDATION_SEED",
+    "TRAIN_POOL",
+    "VALIDATION_POOL",
     "LoadedPolicy",
     "Profile",
     "build_parser",
@@ -128,9 +66,8 @@ __all__ = [
 
 ENV_ID = "flexjax/FlexPPM-v0"
 ALGOS = ("ppo", "sac", "td3")
-TRAIN_SEED = 0  # scenario_seed of the training pool
-VALIDATION_SEED = 1  # scenario_seed of the EvalCallback's held-out pool
-RESERVED_SEEDS = (TRAIN_SEED, VALIDATION_SEED)
+TRAIN_POOL = ("train", 0)  # (scenario_split, scenario_seed) of the training pool
+VALIDATION_POOL = ("validation", 0)  # those of the EvalCallback's held-out pool
 DEFAULT_OUT = "results/rl"
 AGENT_FILES = (
     "model.zip",
@@ -237,11 +174,15 @@ PROFILES: dict[tuple[str, bool], Profile] = {
 }
 
 
-def env_kwargs_for(pool: int, scenario_seed: int, randomize: bool = False) -> dict[str, Any]:
-    """`FlexPPMEnv` kwargs of a random-smooth pool (plant as `PLANT_KWARGS`)."""
+def env_kwargs_for(
+    pool: int, split: tuple[str, int], randomize: bool = False
+) -> dict[str, Any]:
+    """`FlexPPMEnv` kwargs of a random-smooth pool of `pool` trajectories of the sampler's
+    `split` = (split name, seed) (plant as `PLANT_KWARGS`)."""
     return {
         "scenario": "random-smooth",
-        "scenario_seed": scenario_seed,
+        "scenario_split": split[0],
+        "scenario_seed": split[1],
         "scenario_pool": pool,
         "randomize": dict(RANDOMIZE) if randomize else None,
         **PLANT_KWARGS,
@@ -606,8 +547,8 @@ def train(
         env_kwargs = resumed.config["env_kwargs"]
         eval_kwargs = resumed.config["eval_env_kwargs"]
     else:
-        env_kwargs = env_kwargs_for(profile.train_pool, TRAIN_SEED, randomize)
-        eval_kwargs = env_kwargs_for(profile.eval_pool, VALIDATION_SEED, randomize)
+        env_kwargs = env_kwargs_for(profile.train_pool, TRAIN_POOL, randomize)
+        eval_kwargs = env_kwargs_for(profile.eval_pool, VALIDATION_POOL, randomize)
 
     torch.set_num_threads(1)  # deterministic and polite on a shared 2-core machine
     set_random_seed(seed)
@@ -670,9 +611,8 @@ def train(
         "eval_episodes": eval_env.num_envs,
         "eval_freq": profile.eval_freq,
         "checkpoint_freq": profile.checkpoint_freq,
-        "train_seed": TRAIN_SEED,
-        "validation_seed": VALIDATION_SEED,
-        "reserved_seeds": list(RESERVED_SEEDS),
+        "train_pool": list(TRAIN_POOL),
+        "validation_pool": list(VALIDATION_POOL),
         "resumed_from": str(resumed.model) if resumed is not None else None,
         "jax_x64": _jax_x64(),
         "torch_threads": torch.get_num_threads(),

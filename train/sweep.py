@@ -142,9 +142,10 @@ def main(argv: list[str] | None = None) -> int:
 
     # A script may set JAX's configuration; the library never does.
     jax.config.update("jax_enable_x64", True)
+    from flexjax.control.presets import PAPER_RATIOS
+
     import flexjax
     from flexjax.control import emc_gains, modal_feedback
-    from flexjax.control.presets import PAPER_RATIOS
     from flexjax.metrics import find_divergence
     from flexjax.objective import CostRecord, sample_cost
     from flexjax.params import PlantParams

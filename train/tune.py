@@ -8,14 +8,18 @@ uncontrolled paper circle), it tunes the mode-1 gains of each link and the EMC r
 (`flexjax.tuning.EMCTuning`, log-parametrised) with Adam on the loss of
 `flexjax.objective` (default `ObjectiveWeights`), averaged over a robust batch:
 
-- scenarios: the paper circle itself, circle variants, random smooth trajectories and
-  point-to-point moves (`flexjax.tuning.ScenarioMix`), half of them starting from a
-  random modal velocity;
-- plant draws: ω ±5 %, ζ ±20 %, λ_s and λ_a ±10 % (uniform, per link and mode;
-  `flexjax.tuning.PlantTolerances`); every member's forcing uses its own plant.
+- trajectories: circle variants, random smooth trajectories and point-to-point moves
+  (`flexjax.trajectories.TrajectoryMix`, the project's one sampler; never the paper
+  circle itself, a test member only), half of the members starting from a random modal
+  velocity (`flexjax.tuning.InitialDisturbance`);
+- plant draws: MODEL.md §5's spread (`flexjax.randomize.PlantSpread`: ω and ζ per link
+  and mode, sensor and actuator gains per patch); every member's forcing uses its own
+  plant.
 
-Training, validation (early stopping) and held-out test sets use disjoint seeds (seed,
-seed + 1000, seed + 2000). The controller always uses the *nominal* plant's modal filter
+Training, validation (early stopping) and held-out test sets are the sampler's splits of
+those names, disjoint by content (checked on the trajectories' hashes). The held-out
+table comes from the project's one evaluator (`train.harness`). The controller always
+uses the *nominal* plant's modal filter
 and synthesizer and the "ideal" modal velocity (exact sensor rate, MODEL.md §6) — for
 paper EMC, IMSC and tuned EMC alike, so the comparison is like for like; the RL benchmark
 uses "estimated" velocity instead. Float64.
@@ -36,9 +40,8 @@ plus `loss`. `bench_keys()` gives the benchmark's tuning keys.
 Devices: with more than one local device (`--devices N` forces N host devices, by
 XLA_FLAGS set before JAX starts its backend) the training and validation losses, value
 and gradient, run sharded over a `jax.sharding.Mesh` of all of them (`make_loss(...,
-mesh=)`), so those batch sizes must be multiples of the device count; the held-out
-evaluation is sharded too when its size is a multiple, else it runs on one device (the
-`--quick` test set of 3 is). The numbers agree with one device to round-off.
+mesh=)`), so those batch sizes must be multiples of the device count (the held-out
+evaluation pads its set to whole shards). The numbers agree with one device to round-off.
 """
 
 from __future__ import annotations
@@ -74,8 +77,6 @@ __all__ = [
 DEFAULT_OUT = "results/tune/gains.json"
 CONTROLLER_NAMES = ("paper_emc", "imsc", "tuned_emc")
 TABLE_KEYS = ("loss", *METRIC_KEYS)
-VALIDATION_SEED_OFFSET = 1000
-TEST_SEED_OFFSET = 2000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,144 +147,145 @@ class Problem:
     batches: dict[str, Any]  # "train", "validation", "test" → RobustBatch
     members: dict[str, list]  # same keys → list[Member]
     trajectories: dict[str, list]  # same keys → trajectories
-    mix: Any  # ScenarioMix
-    tolerances: Any  # PlantTolerances
+    hashes: dict[str, list[str]]  # same keys → trajectory content hashes (disjoint)
+    mix: Any  # TrajectoryMix
+    spread: Any  # PlantSpread
+
+
+def build_batches(
+    profile: Profile, seed: int, params: Any, constants: Any
+) -> tuple[dict[str, Any], dict[str, list], dict[str, list], dict[str, list[str]]]:
+    """The training, validation and test batches of `profile` for the plant `constants`
+    (of `params`): trajectories of the sampler's split of that name, seed `seed`, times
+    plant draws of `flexjax.randomize` (MODEL.md §5's spread), half the members disturbed.
+    Raises ValueError if two sets share a trajectory (content hashes)."""
+    from flexjax.randomize import PlantSpread, draw_many
+    from flexjax.trajectories import TrajectoryMix, check_disjoint, sample_trajectories
+    from flexjax.tuning import InitialDisturbance, build_batch
+
+    mix = TrajectoryMix(rest_s=profile.rest_s)
+    sizes = {
+        "train": (profile.train_scenarios, profile.train_plants),
+        "validation": (profile.validation_scenarios, profile.validation_plants),
+        "test": (profile.test_scenarios, profile.test_plants),
+    }
+    batches, members, trajectories = {}, {}, {}
+    for index, (name, (n_trajectories, n_plants)) in enumerate(sizes.items()):
+        trajectories[name] = sample_trajectories(name, seed, n_trajectories, profile.horizon_s, mix)
+        key = jax.random.fold_in(jax.random.key(seed), index)
+        plants = draw_many(key, constants, n_plants, PlantSpread())
+        batches[name], members[name] = build_batch(
+            params.geometry, constants, trajectories[name], plants, seed * 3 + index,
+            profile.horizon_s, InitialDisturbance(),
+        )  # fmt: skip
+    hashes = check_disjoint(trajectories)
+    return batches, members, trajectories, hashes
 
 
 def build_problem(profile: Profile, seed: int) -> Problem:
-    """The nominal plant, the starting gains and the three scenario batches."""
+    """The nominal plant (the paper-simulation preset: 10 kHz, ideal velocity), the
+    starting gains and the three batches."""
     import flexjax as fj
     from flexjax.control.emc import imsc_gains
-    from flexjax.control.presets import SIMULATION_WEIGHTING, paper_simulation_emc
-    from flexjax.tuning import (
-        PlantTolerances,
-        ScenarioMix,
-        build_batch,
-        draw_plants,
-        sample_trajectories,
-    )
+    from flexjax.presets import SIMULATION_WEIGHTING, paper_simulation_emc
+    from flexjax.randomize import PlantSpread
+    from flexjax.trajectories import TrajectoryMix
 
     params = fj.preset("paper-simulation")
     constants = fj.model_constants(params)
     r_ctrl = params.modal.r_ctrl
-    scenario = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
-    paper_emc, ratios = paper_simulation_emc(constants, fj.rigid_drive(scenario, constants), r_ctrl)
+    motion = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
+    paper_emc, ratios = paper_simulation_emc(constants, fj.rigid_drive(motion, constants), r_ctrl)
     imsc = imsc_gains(constants, r_ctrl, SIMULATION_WEIGHTING)
-    mix = ScenarioMix(rest_s=profile.rest_s)
-    tolerances = PlantTolerances()
-    sizes = {
-        "train": (profile.train_scenarios, profile.train_plants, 0),
-        "validation": (
-            profile.validation_scenarios,
-            profile.validation_plants,
-            VALIDATION_SEED_OFFSET,
-        ),
-        "test": (profile.test_scenarios, profile.test_plants, TEST_SEED_OFFSET),
-    }
-    batches, members, trajectories = {}, {}, {}
-    for name, (n_scenarios, n_plants, offset) in sizes.items():
-        s = seed + offset
-        trajs = sample_trajectories(
-            s, n_scenarios, profile.horizon_s, mix, include_paper_circle=name == "train"
-        )
-        plants = draw_plants(constants, jax.random.key(s), n_plants, tolerances)
-        batches[name], members[name] = build_batch(
-            params.geometry, constants, trajs, plants, s, profile.horizon_s, mix
-        )
-        trajectories[name] = trajs
+    batches, members, trajectories, hashes = build_batches(profile, seed, params, constants)
     return Problem(
-        params, constants, paper_emc, np.asarray(ratios), imsc, batches, members, trajectories, mix,
-        tolerances,
+        params, constants, paper_emc, np.asarray(ratios), imsc, batches, members, trajectories,
+        hashes, TrajectoryMix(rest_s=profile.rest_s), PlantSpread(),
     )  # fmt: skip
+
+
+def tune_gains(
+    profile: Profile,
+    batches: dict[str, Any],
+    start: Any,
+    parametrisation: Any,
+    weights: Any,
+    config: Any,
+    mesh: Any = None,
+    callback: Any = None,
+):
+    """Adam on the training batch's mean loss from the gains `start`, early stopping on
+    the validation batch's (`flexjax.tuning.optimize`). Returns the tuned gains and the
+    `OptimizationResult`."""
+    from flexjax.tuning import make_loss, optimize, shard_batch
+
+    loss = make_loss(parametrisation, start, weights, profile.checkpoint_every, mesh=mesh)
+    train, validation = batches["train"], batches["validation"]
+    if mesh is not None:
+        train, validation = shard_batch(train, mesh), shard_batch(validation, mesh)
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    forward = jax.jit(loss)
+    result = optimize(
+        lambda p: value_and_grad(p, train),
+        parametrisation.init(start),
+        config,
+        validate=lambda p: forward(p, validation),
+        callback=callback,
+    )
+    return parametrisation.gains(result.params, start), result
 
 
 # --------------------------------------------------------------------------- evaluation
 
 
-def _evaluation_rollout(weights, checkpoint_every, mesh=None):
-    """Jitted (gains, batch) → (trace, per-member loss) for a held-out batch (sharded over
-    `mesh`'s "batch" axis when given)."""
-    from flexjax.control.modal import modal_feedback
-    from flexjax.objective import sample_cost
-    from flexjax.rollout import record_trace, rollout_batch
+def held_out_suite(problem: Problem, weights: Any) -> Any:
+    """The test batch as a `train.harness` suite of one set, "held_out" (its members
+    start from their drawn disturbances), so that the one evaluator scores it."""
+    from flexjax.control import modal_filter_matrix
+    from train.harness import HarnessConfig, MemberSet, Suite
 
-    def record(constants, sample):
-        return record_trace(constants, sample), sample_cost(weights, constants, sample)
+    params, batch = problem.params, problem.batches["test"]
+    members = problem.members["test"]
+    config = HarnessConfig(
+        control_period=params.control_period, dt=params.dt, r_sim=params.modal.r_sim,
+        saturation=params.v_saturation, r_ctrl=params.modal.r_ctrl, weights=weights,
+    )  # fmt: skip
+    trajectories = [problem.trajectories["test"][m.trajectory] for m in members]
+    held_out = MemberSet(
+        name="held_out",
+        trajectories=trajectories,
+        constants=batch.constants,
+        perturbed=True,
+        motion_end_s=np.asarray([m.motion_end_s for m in members]),
+        n_samples=batch.n_samples,
+        reset_keys=jax.random.split(jax.random.PRNGKey(0), batch.size),
+        initial_state=batch.initial_state,
+    )
+    r_ctrl = params.modal.r_ctrl
+    return Suite(
+        config=config,
+        params=params,
+        nominal=problem.constants,
+        sets=[held_out],
+        drives={"held_out": batch.drive},
+        modal_filter=np.asarray(modal_filter_matrix(problem.constants, r_ctrl)),
+    )
 
-    @jax.jit
-    def run(gains, batch):
-        result = rollout_batch(
-            batch.constants,
-            batch.drive,
-            modal_feedback,
-            gains,
-            gains.init_state(),
-            batch.initial_state,
-            record,
-            batched=batch.batched,
-            mesh=mesh,
-        )
-        trace, cost = result.recorded
-        return trace, jnp.sum(cost, axis=-1)
 
-    return run
+def evaluate(controllers: dict[str, Any], suite: Any, mesh: Any = None) -> dict[str, dict]:
+    """Metrics (MODEL.md §7) and `loss` of each controller (ModalGains) on the suite of
+    `held_out_suite`, by `train.harness.evaluate` (references from "none" on the same
+    members), summarised over the members (mean and KEY.std)."""
+    from flexjax.control import modal_feedback
+    from train.harness import Classical
+    from train.harness import evaluate as harness_evaluate
 
-
-def evaluate(
-    controllers: dict[str, Any], batch, members, constants, weights, mesh=None
-) -> dict[str, dict[str, Any]]:
-    """Metrics (MODEL.md §7, `flexjax.metrics.summarize` of the members) and `loss` of
-    each controller (ModalGains) on `batch`; references from the uncontrolled runs of the
-    same members (zero gains: the same rollout, no control). With a `mesh` (axis "batch")
-    the rollouts are sharded over it."""
-    from flexjax.metrics import batch_metrics, reference_from_uncontrolled, summarize
-
-    run = _evaluation_rollout(weights, None, mesh)
-    some = next(iter(controllers.values()))
-    off = some.replace(g_q=jnp.zeros_like(some.g_q), g_v=jnp.zeros_like(some.g_v))
-    omega = np.asarray(batch.constants.omega)  # (B, 3, r)
-    probe = np.asarray(constants.probe_shapes)
-    n = batch.n_samples
-    t = np.arange(n) * constants.dt * constants.substeps
-    ends = [m.motion_end_s for m in members]
-
-    def arrays(gains):
-        trace, losses = jax.device_get(run(gains, batch))
-        w_s = np.asarray(gains.filter)
-        q_hat = np.einsum("lkm,bnlm->bnlk", w_s, np.asarray(trace.v_sensor))
-        return trace, q_hat, np.asarray(losses)
-
-    unc, unc_hat, _ = arrays(off)
-    references = [
-        reference_from_uncontrolled(
-            t,
-            np.asarray(unc.q[b]),
-            unc_hat[b],
-            probe_shapes=probe,
-            motion_end_s=ends[b],
-            frequencies_hz=omega[b, :, :2] / (2 * math.pi),
-        )
-        for b in range(batch.size)
-    ]
-    out = {}
-    for name, gains in controllers.items():
-        trace, q_hat, losses = arrays(gains)
-        runs = batch_metrics(
-            t,
-            np.asarray(trace.q),
-            np.asarray(trace.q_dot),
-            np.asarray(trace.v_act),
-            np.asarray(trace.w_patch),
-            q_hat,
-            omega=omega,
-            probe_shapes=probe,
-            motion_end_s=ends,
-            reference=references,
-        )
-        for r, loss in zip(runs, losses, strict=True):
-            r["loss"] = None if r["diverged"] else float(loss)
-        out[name] = summarize(runs)
-    return out
+    candidates = {
+        name: Classical(modal_feedback, gains, gains.init_state())
+        for name, gains in controllers.items()
+    }
+    evaluation = harness_evaluate(suite, candidates, mesh=mesh)
+    return {name: evaluation.summary(name, ("held_out",)) for name in controllers}
 
 
 def _fmt(value: float | None) -> str:
@@ -511,13 +513,8 @@ def main(argv: list[str] | None = None) -> int:
     import flexjax
     from flexjax.gains_file import save_gains
     from flexjax.objective import ObjectiveWeights
-    from flexjax.tuning import (
-        OptimizerConfig,
-        describe_trajectory,
-        make_loss,
-        optimize,
-        shard_batch,
-    )
+    from flexjax.trajectories import describe_trajectory
+    from flexjax.tuning import OptimizerConfig
 
     try:
         mesh = _mesh(args.devices)
@@ -547,23 +544,11 @@ def main(argv: list[str] | None = None) -> int:
     weights = ObjectiveWeights()
     parametrisation = _parametrisation(args.parametrisation, problem.paper_ratios)
     start_gains = problem.paper_emc
-    params0 = parametrisation.init(start_gains)
-    try:
-        loss = make_loss(parametrisation, start_gains, weights, profile.checkpoint_every, mesh=mesh)
-        train, validation = problem.batches["train"], problem.batches["validation"]
-        if mesh is not None:
-            train, validation = shard_batch(train, mesh), shard_batch(validation, mesh)
-        value_and_grad = jax.jit(jax.value_and_grad(loss))
-        forward = jax.jit(loss)
-        log(
-            f"train {train.size} members × {train.n_samples} samples, validation "
-            f"{validation.size}, test {problem.batches['test'].size}; compiling ..."
-        )
-        value_and_grad(params0, train)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-
+    train, validation = problem.batches["train"], problem.batches["validation"]
+    log(
+        f"train {train.size} members × {train.n_samples} samples, validation "
+        f"{validation.size}, test {problem.batches['test'].size}; compiling ..."
+    )
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
@@ -573,7 +558,10 @@ def main(argv: list[str] | None = None) -> int:
 
     def progress(record) -> None:
         if not record.accepted:
-            message = f"step {record.step} rejected: {record.reason} (update scale now {record.step_scale * config.backtrack:g})"
+            message = (
+                f"step {record.step} rejected: {record.reason} "
+                f"(update scale now {record.step_scale * config.backtrack:g})"
+            )
             rejected.append(message)
             (bar.write if bar is not None else log)(message)
         if bar is not None:
@@ -584,17 +572,19 @@ def main(argv: list[str] | None = None) -> int:
             bar.set_postfix(post)
 
     tune_start = time.perf_counter()
-    result = optimize(
-        lambda p: value_and_grad(p, train),
-        params0,
-        config,
-        validate=lambda p: forward(p, validation),
-        callback=progress,
-    )
+    try:
+        tuned, result = tune_gains(
+            profile, problem.batches, start_gains, parametrisation, weights, config, mesh,
+            progress,
+        )  # fmt: skip
+    except ValueError as error:
+        if bar is not None:
+            bar.close()
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     tune_s = time.perf_counter() - tune_start
     if bar is not None:
         bar.close()
-    tuned = parametrisation.gains(result.params, start_gains)
     log(
         f"stopped: {result.stopped}; best step {result.best_step}; training loss "
         f"{result.initial_loss:.5g} → {result.final_loss:.5g}; validation "
@@ -606,27 +596,20 @@ def main(argv: list[str] | None = None) -> int:
     test = problem.batches["test"]
     tuned_name = f"tuned_{args.parametrisation}"  # tuned_emc by default
     controllers = {"paper_emc": problem.paper_emc, "imsc": problem.imsc, tuned_name: tuned}
-    test_mesh = mesh if mesh is not None and test.size % n_devices == 0 else None
-    if mesh is not None and test_mesh is None:
-        log(f"held-out set of {test.size} members: not a multiple of {n_devices}, one device")
-    table = evaluate(
-        controllers, test, problem.members["test"], problem.constants, weights, test_mesh
-    )
+    table = evaluate(controllers, held_out_suite(problem, weights), mesh)
 
     configuration = {
         "command": "python -m train.tune " + " ".join(argv if argv is not None else sys.argv[1:]),
         "profile": dataclasses.asdict(profile),
-        "seeds": {
-            "train": args.seed,
-            "validation": args.seed + VALIDATION_SEED_OFFSET,
-            "test": args.seed + TEST_SEED_OFFSET,
-        },
+        "seed": args.seed,
+        "splits": ["train", "validation", "test"],
+        "trajectory_hashes": problem.hashes,
         "velocity": "ideal",
         "dtype": "float64",
         "devices": n_devices,
         "plant_preset": "paper-simulation",
-        "tolerances": dataclasses.asdict(problem.tolerances),
-        "scenario_mix": dataclasses.asdict(problem.mix),
+        "plant_spread": dataclasses.asdict(problem.spread),
+        "trajectory_mix": dataclasses.asdict(problem.mix),
         "train_trajectories": [describe_trajectory(t) for t in problem.trajectories["train"]],
         "objective": dataclasses.asdict(weights),
         "optimizer": dataclasses.asdict(config),
@@ -651,8 +634,8 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - start
     header = (
         f"# Held-out comparison ({test.size} members: {len(problem.trajectories['test'])} "
-        f"unseen scenarios × {profile.test_plants} unseen plant draws, test seed "
-        f"{args.seed + TEST_SEED_OFFSET}; ideal modal velocity, float64)\n"
+        f"trajectories of the test split × {profile.test_plants} plant draws, seed "
+        f"{args.seed}; ideal modal velocity, float64)\n"
     )
     (out.parent / "table.md").write_text(header + "\n" + text + "\n")
     print(header)
@@ -678,20 +661,21 @@ def _bench_problem(horizon_s: float, batch: int, seed: int = 0):
     `batch` plant draws and initial disturbances; EMC with the paper's ratios (22)."""
     import flexjax as fj
     from flexjax.control.emc import emc_gains
-    from flexjax.control.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
     from flexjax.plant import PlantState
-    from flexjax.tuning import RobustBatch, draw_plants
+    from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
+    from flexjax.randomize import draw_many
+    from flexjax.tuning import RobustBatch
 
     params = fj.PlantParams()
     constants = fj.model_constants(params)
     n_rev = max(5, math.ceil(5 * horizon_s))
-    scenario = fj.sample_motion(
+    motion = fj.sample_motion(
         fj.PaperCircle(n_rev=n_rev, rest=0.0), params.geometry, params.dt, params.substeps
     )
-    drive = fj.rigid_drive(scenario, constants)
+    drive = fj.rigid_drive(motion, constants)
     n_steps = int(round(horizon_s / params.dt))
     drive = jax.tree.map(lambda x: x[:n_steps], drive)
-    plants = draw_plants(constants, jax.random.key(seed), batch)
+    plants = draw_many(jax.random.key(seed), constants, batch)
     rng = np.random.default_rng(seed)
     q_dot = jnp.asarray(rng.normal(scale=1e-3, size=(batch, *constants.omega.shape)))
     state = PlantState(q=jnp.zeros_like(q_dot), q_dot=q_dot)
@@ -747,7 +731,7 @@ def bench_keys(quick: bool = False) -> dict:
       named in `tune_peak_mem_method` (XLA's memory analysis); without `quick` also
       `tune_peak_rss_mb`, the peak RSS of a fresh subprocess running it once.
 
-    The batch: 256 plant draws (±5 % ω, ±20 % ζ, ±10 % λ_s, λ_a) with random initial
+    The batch: 256 plant draws (MODEL.md §5's spread) with random initial
     modal velocities, on one shared paper-circle drive; `checkpoint_every` = 50, the
     tuner's default. Best of 3 (1 with `quick`), both timings in this process.
     """
