@@ -26,13 +26,12 @@ from flexjax import (
     PatchParams,
     PlantParams,
     PlantState,
-    sample_motion,
     model_constants,
     rigid_drive,
     rollout,
+    sample_motion,
 )
 from flexjax.control import (
-    CONTROLLERS,
     PPF,
     ModalGains,
     OnlineEMC,
@@ -46,7 +45,6 @@ from flexjax.control import (
     imsc_gains,
     lowpass_coefficient,
     lqr_gains,
-    make_controller,
     modal_energies,
     modal_estimate,
     modal_feedback,
@@ -57,12 +55,16 @@ from flexjax.control import (
     synthesizer_matrix,
     velocity_feedback,
 )
-from flexjax.control.base import Measurement
 from flexjax.control.estimation import RateEstimator
 from flexjax.control.poles import modal_state_matrix
-from flexjax.control.presets import paper_simulation_emc, uncontrolled_energies
+from flexjax.loop import Measurement, SensorNoise
 from flexjax.metrics import Reference, find_divergence, rollout_metrics
-from flexjax.rollout import SensorNoise
+from flexjax.presets import (
+    CONTROLLERS,
+    make_controller,
+    paper_simulation_emc,
+    uncontrolled_energies,
+)
 from tests.flexjax._reference import (
     measured_omega,
     modal_integrals_closed_form,

@@ -118,3 +118,58 @@ def test_scenario_sampling_grid():
         circle_joint_motion((np.arange(100) + 0.5) * 1e-4)[4],
         atol=1e-12,
     )
+
+
+# --------------------------------------------------------------------------------------
+# forcing, quasi-static response, preview
+
+
+def test_quasi_static_response_is_the_forcing_over_omega_squared(constants, params):
+    """A slow move (1 s point-to-point) is quasi-static: the plant's own response to the
+    rigid forcing of the drive, integrated without control, follows q = f / ω² within
+    a percent of its peak once the start transient has decayed."""
+    import jax
+
+    from flexjax.control import no_control
+    from flexjax.drive import quasi_static, rigid_drive
+    from flexjax.rollout import record_trace, rollout
+
+    home = np.asarray(HOME_POSE)
+    move = PointToPoint(start=jnp.asarray(home), end=jnp.asarray(home + [0.012, 0.008, 0.02]),
+                        move_time=1.0, rest=0.0)  # fmt: skip
+    motion = sample_motion(move, params.geometry, params.dt, params.substeps)
+    drive = rigid_drive(motion, constants)
+    run = jax.jit(rollout, static_argnames=("controller", "record"))
+    q = np.asarray(run(constants, drive, no_control, record=record_trace).recorded.q)
+    q_qs = np.asarray(quasi_static(constants, motion.samples))[:-1]  # (N_c, 3, r)
+    settled = slice(q.shape[0] // 5, None)  # mode 1 decays in ~0.04 s
+    for link in range(3):
+        peak = np.abs(q_qs[settled, link, 0]).max()
+        error = np.abs(q[settled, link, 0] - q_qs[settled, link, 0]).max()
+        assert peak > 0 and error < 0.01 * peak, (link, error, peak)
+
+
+def test_drive_of_node_forcing_is_rigid_drive(constants, params):
+    """The env's randomised pools integrate `node_forcing` per step with `drive_of`: the
+    same increments as `rigid_drive` of the whole motion."""
+    from flexjax.drive import drive_of, forcing_weights, node_forcing, rigid_drive
+
+    motion = sample_motion(PaperCircle(rest=0.01), params.geometry, params.dt, 10)
+    whole = rigid_drive(motion, constants)
+    nodes = node_forcing(motion, constants.guide_angle)
+    rows = drive_of(nodes, constants, forcing_weights(constants))
+    for a, b in zip((whole.dq, whole.dv, whole.beta_d_sq), (rows.dq, rows.dv, rows.beta_d_sq),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-14 * float(jnp.abs(a).max()))
+
+
+def test_preview_reads_ahead_and_holds_the_end(params):
+    from flexjax.drive import commanded, preview
+
+    motion = sample_motion(PaperCircle(rest=0.01), params.geometry, params.dt, 10)
+    plan = commanded(motion)
+    n = plan.rho_dd.shape[0]
+    window = preview(plan, jnp.asarray(5), 3)
+    np.testing.assert_array_equal(window.rho_dd, plan.rho_dd[5:9])
+    end = preview(plan, jnp.asarray(n - 2), 3)
+    np.testing.assert_array_equal(end.beta_dd, np.asarray(plan.beta_dd)[[n - 2, n - 1, n - 1, n - 1]])

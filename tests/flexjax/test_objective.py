@@ -1,6 +1,7 @@
-"""The differentiable cost of `flexjax.objective` against hand-computed values on
-constructed samples: deflection and energy terms, phase split, settling weight, effort,
-and the saturation penalty (zero below V_sat, with a nonzero gradient above)."""
+"""The differentiable cost rate of `flexjax.objective` against hand-computed values on
+constructed states: deflection (patch centres and tip) and energy terms, phase split,
+settling weight, effort, and the saturation penalty (zero below V_sat, with a nonzero
+gradient above)."""
 
 from __future__ import annotations
 
@@ -9,56 +10,42 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexjax.control.base import Measurement
-from flexjax.objective import CostRecord, ObjectiveWeights, sample_cost
-from flexjax.plant import PlantState
-from flexjax.rollout import Sample
+from flexjax.objective import ObjectiveWeights, cost_rate
+from tests.flexjax._reference import mode_shape, pinned_free_roots
 
 M = 3  # patches per link
 R = 5  # simulated modes
 
 
-def make_sample(constants, q=None, q_dot=None, v_cmd=None, since_stop=-0.1) -> Sample:
-    """A sample with the given state and command; v_act is the clipped command."""
+def rate(weights, constants, q=None, q_dot=None, v_cmd=None, since_stop=-0.1) -> float:
+    """cost_rate of the given state and command; v_act is the clipped command."""
     z = np.zeros((3, R))
     q = jnp.asarray(z if q is None else q)
     q_dot = jnp.asarray(z if q_dot is None else q_dot)
     v_cmd = jnp.zeros((3, M)) if v_cmd is None else jnp.asarray(v_cmd, dtype=float)
     v_sat = constants.v_saturation
-    measurement = Measurement(
-        t=jnp.asarray(0.0),
-        v_sensor=jnp.zeros((3, M)),
-        v_sensor_rate=jnp.zeros((3, M)),
-        q=q,
-        q_dot=q_dot,
-    )
-    return Sample(
-        state=PlantState(q=q, q_dot=q_dot),
-        measurement=measurement,
-        v_cmd=v_cmd,
-        v_act=jnp.clip(v_cmd, -v_sat, v_sat),
-        controller_state=None,
-        since_stop=jnp.asarray(since_stop),
-    )
-
-
-def period(constants) -> float:
-    return constants.dt * constants.substeps
+    v_act = jnp.clip(v_cmd, -v_sat, v_sat)
+    return cost_rate(weights, constants, q, q_dot, v_cmd, v_act, jnp.asarray(since_stop))
 
 
 ONLY_VIBRATION = dict(effort=0.0, saturation=0.0)
 
 
-def test_deflection_term_by_hand(constants):
+def test_deflection_term_by_hand(constants, params):
+    """The mean of (w / w_ref)² over the three patch centres and the tip of each link,
+    with Y_j(x) of eq. (2) written out independently of flexjax.modes."""
     weights = ObjectiveWeights(**ONLY_VIBRATION)
     q = np.zeros((3, R))
     q[0, 0], q[1, 1], q[2, 4] = 2e-5, -1e-5, 3e-6
-    shapes = np.asarray(constants.patch_shapes)  # (3, m, r): Y_j at the patch centres
-    w = np.array([[shapes[i, k] @ q[i] for k in range(M)] for i in range(3)])
-    expected = np.mean((w / 1e-5) ** 2) * period(constants)
-    got = sample_cost(weights, constants, make_sample(constants, q=q))
-    np.testing.assert_allclose(float(got), expected, rtol=1e-13)
-    assert expected > 0
+    link = params.link
+    points = np.array([*params.patches.centers, link.length])  # patch centres, then the tip
+    shapes = mode_shape(pinned_free_roots(R), points, link.mass, link.length)  # (m + 1, r)
+    w = q @ shapes.T  # (3, m + 1)
+    expected = np.mean((w / 1e-5) ** 2)
+    got = rate(weights, constants, q=q)
+    np.testing.assert_allclose(float(got), expected, rtol=1e-12)
+    tip_share = np.sum(w[:, -1] ** 2) / np.sum(w**2)
+    assert expected > 0 and tip_share > 0.1  # the tip is read, and weighs
 
 
 def test_energy_term_by_hand(constants):
@@ -66,8 +53,8 @@ def test_energy_term_by_hand(constants):
     q = np.full((3, R), 1e-6)
     q_dot = np.full((3, R), 2e-3)
     omega = np.asarray(constants.omega)
-    expected = np.sum(omega**2 * q**2 + q_dot**2) / 2e-5 * period(constants)
-    got = sample_cost(weights, constants, make_sample(constants, q=q, q_dot=q_dot))
+    expected = np.sum(omega**2 * q**2 + q_dot**2) / 2e-5
+    got = rate(weights, constants, q=q, q_dot=q_dot)
     np.testing.assert_allclose(float(got), expected, rtol=1e-13)
 
 
@@ -88,16 +75,16 @@ def test_phase_split_and_settling_weight(constants, since_stop, factor):
     unit = ObjectiveWeights(motion=1.0, residual=1.0, settling=0.0, **ONLY_VIBRATION)
     q = np.zeros((3, R))
     q[1, 0] = 1e-5
-    base = float(sample_cost(unit, constants, make_sample(constants, q=q, since_stop=-1.0)))
-    got = float(sample_cost(weights, constants, make_sample(constants, q=q, since_stop=since_stop)))
+    base = float(rate(unit, constants, q=q, since_stop=-1.0))
+    got = float(rate(weights, constants, q=q, since_stop=since_stop))
     np.testing.assert_allclose(got, factor * base, rtol=1e-13)
 
 
 def test_effort_term_by_hand(constants):
     weights = ObjectiveWeights(effort=0.1, voltage_ref_v=10.0, saturation=0.0)
     volts = np.array([[5.0, -5.0, 0.0], [10.0, 0.0, 0.0], [0.0, 0.0, 20.0]])
-    expected = 0.1 * np.mean((volts / 10.0) ** 2) * period(constants)
-    got = sample_cost(weights, constants, make_sample(constants, v_cmd=volts))
+    expected = 0.1 * np.mean((volts / 10.0) ** 2)
+    got = rate(weights, constants, v_cmd=volts)
     np.testing.assert_allclose(float(got), expected, rtol=1e-13)
 
 
@@ -106,13 +93,13 @@ def test_saturation_penalty_only_above_v_sat(constants):
     v_sat = float(constants.v_saturation)
     below = np.full((3, M), 0.99 * v_sat)
     below[0, 0] = -0.99 * v_sat
-    assert float(sample_cost(weights, constants, make_sample(constants, v_cmd=below))) == 0.0
+    assert float(rate(weights, constants, v_cmd=below)) == 0.0
     above = np.zeros((3, M))
     above[0, 1] = v_sat + 10.0
     above[2, 2] = -(v_sat + 20.0)
     expected = 2.0 * np.mean((np.maximum(np.abs(above) - v_sat, 0) / 10.0) ** 2)
-    got = float(sample_cost(weights, constants, make_sample(constants, v_cmd=above)))
-    np.testing.assert_allclose(got, expected * period(constants), rtol=1e-13)
+    got = float(rate(weights, constants, v_cmd=above))
+    np.testing.assert_allclose(got, expected, rtol=1e-13)
 
 
 def test_saturation_penalty_gradient(constants):
@@ -122,13 +109,13 @@ def test_saturation_penalty_gradient(constants):
     v_sat = float(constants.v_saturation)
 
     def cost(v_cmd):
-        return sample_cost(weights, constants, make_sample(constants, v_cmd=v_cmd))
+        return rate(weights, constants, v_cmd=v_cmd)
 
     volts = np.zeros((3, M))
     volts[0, 0], volts[1, 1], volts[2, 2] = v_sat + 10.0, -(v_sat + 5.0), 0.5 * v_sat
     grad = np.asarray(jax.grad(cost)(jnp.asarray(volts)))
     n = 3 * M
-    scale = period(constants) * 2 / (10.0**2 * n)
+    scale = 2 / (10.0**2 * n)
     np.testing.assert_allclose(grad[0, 0], scale * 10.0, rtol=1e-12)
     np.testing.assert_allclose(grad[1, 1], -scale * 5.0, rtol=1e-12)
     mask = np.ones((3, M), bool)
@@ -147,19 +134,24 @@ def test_terms_add_up(constants):
         ObjectiveWeights(motion=0.0, residual=0.0, saturation=0.0),
         ObjectiveWeights(motion=0.0, residual=0.0, effort=0.0),
     ]
-    sample = make_sample(constants, q=q, v_cmd=volts)
-    total = float(sample_cost(weights, constants, sample))
-    pieces = [float(sample_cost(w, constants, sample)) for w in parts]
+    total = float(rate(weights, constants, q=q, v_cmd=volts))
+    pieces = [float(rate(w, constants, q=q, v_cmd=volts)) for w in parts]
     assert all(p > 0 for p in pieces)
     np.testing.assert_allclose(total, sum(pieces), rtol=1e-13)
 
 
-def test_cost_record_is_sample_cost_and_hashable(constants):
-    weights = ObjectiveWeights(effort=0.3)
-    record = CostRecord(weights)
-    sample = make_sample(constants, q=np.full((3, R), 1e-6), v_cmd=np.ones((3, M)))
-    assert float(record(constants, sample)) == float(sample_cost(weights, constants, sample))
-    assert hash(record) == hash(CostRecord(ObjectiveWeights(effort=0.3)))
+def test_vibration_only_drops_effort_and_saturation(constants):
+    """`loss_vib`'s weights: the same vibration term, no voltage terms."""
+    weights = ObjectiveWeights(effort=0.3, saturation=2.0)
+    q = np.full((3, R), 1e-6)
+    volts = np.full((3, M), 200.0)
+    only = weights.vibration_only()
+    assert (only.effort, only.saturation) == (0.0, 0.0) and hash(only) == hash(only)
+    np.testing.assert_allclose(
+        float(rate(only, constants, q=q, v_cmd=volts)),
+        float(rate(weights, constants, q=q)) - float(rate(weights, constants)),
+        rtol=1e-13,
+    )
 
 
 @pytest.mark.parametrize(

@@ -12,11 +12,11 @@ from flexjax import (
     PaperCircle,
     PlantParams,
     PlantState,
-    sample_motion,
     model_constants,
     rigid_drive,
     rollout,
     rollout_batch,
+    sample_motion,
 )
 from flexjax.control import ModalGains, constant_voltage, modal_feedback, no_control
 from tests.flexjax._reference import rollout_jit
@@ -25,9 +25,13 @@ DURATION = 0.03  # 300 plant steps: short, but with the 1 ms start ramp inside
 GEOMETRY = Geometry()
 BATCH = 3
 
-rollout_batch_jit = jax.jit(
-    rollout_batch, static_argnames=("controller", "record", "batched", "unroll")
-)
+def rollout_batch_jit(constants, drive, controller, *args, in_axes=None, **kwargs):
+    """`rollout_batch` under jit (controller, in_axes and the keyword arguments closed over)."""
+
+    def run(constants, drive, *args):
+        return rollout_batch(constants, drive, controller, *args, in_axes=in_axes, **kwargs)
+
+    return jax.jit(run)(constants, drive, *args)
 
 
 def _stack(trees):
@@ -36,8 +40,8 @@ def _stack(trees):
 
 def _drive(constants, circle=None, substeps=1):
     circle = PaperCircle() if circle is None else circle
-    scenario = sample_motion(circle, GEOMETRY, constants.dt, substeps, duration=DURATION)
-    return rigid_drive(scenario, constants)
+    motion = sample_motion(circle, GEOMETRY, constants.dt, substeps, duration=DURATION)
+    return rigid_drive(motion, constants)
 
 
 def _initial_states(seed=0, n=BATCH):
@@ -87,7 +91,7 @@ def test_batched_initial_state_equals_loop(setup):
         modal_feedback,
         controller_params=gains,
         initial_state=_stack(states),
-        batched=("initial_state",),
+        in_axes={"initial_state": 0},
     )
     assert batched.recorded.q.shape == (BATCH, 300, 3, 5)
     _assert_batch_equals_loop(batched, singles)
@@ -108,7 +112,7 @@ def test_batched_controller_params_equals_loop(setup):
         modal_feedback,
         controller_params=_stack(gains),
         initial_state=state,
-        batched=("controller_params",),
+        in_axes={"controller_params": 0},
     )
     _assert_batch_equals_loop(batched, singles)
     # The gains matter: the three rollouts differ.
@@ -124,7 +128,7 @@ def test_batched_constants_equals_loop(setup):
     plants = [constants.replace(omega=constants.omega * f) for f in (0.9, 1.0, 1.1)]
     singles = [rollout_jit(c, drive, modal_feedback, controller_params=gains) for c in plants]
     batched = rollout_batch_jit(
-        _stack(plants), drive, modal_feedback, controller_params=gains, batched=("constants",)
+        _stack(plants), drive, modal_feedback, controller_params=gains, in_axes={"constants": 0}
     )
     _assert_batch_equals_loop(batched, singles)
     assert float(jnp.abs(batched.recorded.q[0] - batched.recorded.q[2]).max()) > 1e-2 * float(
@@ -139,7 +143,7 @@ def test_batched_drive_equals_loop(setup):
     drives = [_drive(constants, PaperCircle(radius=r)) for r in (0.005, 0.010, 0.015)]
     singles = [rollout_jit(constants, d, modal_feedback, controller_params=gains) for d in drives]
     batched = rollout_batch_jit(
-        constants, _stack(drives), modal_feedback, controller_params=gains, batched=("drive",)
+        constants, _stack(drives), modal_feedback, controller_params=gains, in_axes={"drive": 0}
     )
     _assert_batch_equals_loop(batched, singles)
     # Linear plant, drive ∝ radius to first order: the 15 mm response is about 3× the 5 mm one.
@@ -173,15 +177,20 @@ def test_batched_everything_equals_loop(setup):
         controller_params=_stack(gains),
         controller_state=_stack(controller_states),
         initial_state=_stack(states),
-        batched=("constants", "drive", "controller_params", "controller_state", "initial_state"),
+        in_axes={"constants": 0, "drive": 0, "controller_params": 0, "controller_state": 0, "initial_state": 0},
     )
     _assert_batch_equals_loop(batched, singles)
     np.testing.assert_array_equal(batched.controller_state[0], [300, 301, 301])
     np.testing.assert_allclose(batched.recorded.v_act[1, 0], 10.0)  # the held start voltage
 
 
+def _axes(constants, *batched):
+    """in_axes of `constants` with a batch axis on the leaves `batched` only."""
+    return jax.tree.map(lambda _: None, constants).replace(**{name: 0 for name in batched})
+
+
 def test_batched_constants_fields_equal_loop(setup):
-    """batched=("constants.omega", "constants.sensor_constant"): those leaves (B, ...),
+    """in_axes={"constants": 0 on omega and sensor_constant}: those leaves (B, ...),
     every other leaf of the constants shared, equals a loop over the plants; the initial
     state defaults to rest for each member."""
     constants, drive, gains = setup
@@ -200,26 +209,27 @@ def test_batched_constants_fields_equal_loop(setup):
         drive,
         modal_feedback,
         controller_params=gains,
-        batched=("constants.omega", "constants.sensor_constant"),
+        in_axes={"constants": _axes(constants, "omega", "sensor_constant")},
     )
     assert batched.recorded.q.shape == (BATCH, 300, 3, 5)
     _assert_batch_equals_loop(batched, singles)
 
 
-def test_batched_fields_are_checked(setup):
-    """Field names must be array fields of a dataclass input, with arrays."""
+def test_in_axes_are_checked(setup):
+    """in_axes entries must be 0 or None, a prefix of the input, on an input name."""
     constants, drive, gains = setup
-    with pytest.raises(ValueError, match="no array fields"):
-        rollout_batch(constants, drive, no_control, batched=("constants.stiffness",))
-    with pytest.raises(ValueError, match="no array fields"):
-        rollout_batch(constants, drive, no_control, batched=("constants.dt",))  # static
-    with pytest.raises(ValueError, match="not a dataclass"):
-        rollout_batch(
-            constants, drive, HELD_TWICE, gains, (0, jnp.zeros((3, 3))),
-            batched=("controller_state.count",),
-        )  # fmt: skip
+    with pytest.raises(ValueError, match="0 or None"):
+        rollout_batch(constants, drive, no_control, in_axes={"constants": 1})
+    with pytest.raises(ValueError, match="not a prefix"):
+        rollout_batch(constants, drive, no_control, in_axes={"constants": (0, None)})
+    with pytest.raises(ValueError, match="scalar leaf"):
+        axes = _axes(constants, "omega").replace(v_saturation=0)
+        rollout_batch(constants.replace(omega=constants.omega[None]), drive, no_control,
+                      in_axes={"constants": axes})  # fmt: skip
     with pytest.raises(ValueError, match="nonsense"):
-        rollout_batch(constants, drive, no_control, batched=("nonsense.omega",))
+        rollout_batch(constants, drive, no_control, in_axes={"nonsense": 0})
+    with pytest.raises(ValueError, match="batches no array"):
+        rollout_batch(constants, drive, no_control, in_axes={"controller_params": 0})
 
 
 def test_vmap_of_rollout_equals_rollout_batch(setup):
@@ -240,7 +250,7 @@ def test_vmap_of_rollout_equals_rollout_batch(setup):
         modal_feedback,
         controller_params=gains,
         initial_state=states,
-        batched=("controller_params", "initial_state"),
+        in_axes={"controller_params": 0, "initial_state": 0},
     )
     for a, b in zip(
         jax.tree.leaves((vmapped.state, vmapped.recorded)),
@@ -254,7 +264,7 @@ def test_rollout_batch_rejects_bad_batch_specs(setup):
     """Unknown names, and batched inputs of different sizes, raise ValueError."""
     constants, drive, gains = setup
     with pytest.raises(ValueError, match="nonsense"):
-        rollout_batch(constants, drive, no_control, batched=("nonsense",))
+        rollout_batch(constants, drive, no_control, in_axes={"nonsense": 0})
     states = _stack(_initial_states(4, 2))
     with pytest.raises(ValueError, match="batch size"):
         rollout_batch(
@@ -263,7 +273,7 @@ def test_rollout_batch_rejects_bad_batch_specs(setup):
             modal_feedback,
             controller_params=_stack([gains] * 3),
             initial_state=states,
-            batched=("controller_params", "initial_state"),
+            in_axes={"controller_params": 0, "initial_state": 0},
         )
 
 

@@ -20,7 +20,7 @@ SCRIPT = textwrap.dedent(
     from jax.sharding import Mesh
     import flexjax as fj
     from flexjax.control import emc_gains, modal_feedback
-    from flexjax.control.presets import PAPER_RATIOS
+    from flexjax.presets import PAPER_RATIOS
     from flexjax.objective import CostRecord
     from flexjax.plant import PlantState
     from flexjax.rollout import rollout_batch
@@ -82,7 +82,7 @@ TUNING_SCRIPT = textwrap.dedent(
     from jax.sharding import Mesh
     import flexjax as fj
     from flexjax.control.emc import emc_gains
-    from flexjax.control.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
+    from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
     from flexjax.tuning import (
         EMCTuning, RobustBatch, ScenarioMix, build_batch, draw_plants, make_loss, shard_batch,
     )

@@ -225,3 +225,75 @@ def test_random_smooth_is_deterministic_and_starts_and_ends_at_home():
             rho, _, _, disc = ik_reference(p)
             assert np.all(disc > 0) and np.all((rho > 0) & (rho < 0.25))
         assert np.all(np.asarray(_motion(trajectory, t_grid).margin) > 0)
+
+
+# --------------------------------------------------------------------------------------
+# the sampler of training, validation and test sets
+
+
+def test_sampler_is_seeded_per_split_and_of_one_length():
+    from flexjax.trajectories import describe_trajectory, sample_trajectories
+
+    a = sample_trajectories("train", 7, 10, 1.3)
+    b = sample_trajectories("train", 7, 10, 1.3)
+    c = sample_trajectories("train", 8, 10, 1.3)
+    d = sample_trajectories("test", 7, 10, 1.3)
+    assert len(a) == 10 and {type(t).__name__ for t in a} == {
+        "PaperCircle", "RandomSmooth", "PointToPoint",
+    }  # fmt: skip
+    assert all(math.isclose(t.duration, 1.3, abs_tol=1e-9) for t in a)
+    described = [describe_trajectory(t) for t in a]
+    assert described == [describe_trajectory(t) for t in b]
+    assert described != [describe_trajectory(t) for t in c]
+    # The same seed in another split draws other trajectories, family by family.
+    other = [describe_trajectory(t) for t in d]
+    assert all(x != y for x, y in zip(described, other, strict=True))
+
+
+def test_splits_are_disjoint_by_content_and_never_hold_the_paper_circle():
+    from flexjax.trajectories import (
+        SPLITS,
+        check_disjoint,
+        sample_trajectories,
+        trajectory_hash,
+    )
+
+    sets = {split: sample_trajectories(split, 0, 24, 1.301) for split in SPLITS}
+    hashes = check_disjoint(sets)
+    every = [h for split in SPLITS for h in hashes[split]]
+    assert len(set(every)) == len(every)
+    paper = trajectory_hash(PaperCircle())
+    assert paper not in every
+    # A trajectory in two sets is named, whatever object it is.
+    clone = PaperCircle(radius=float(sets["train"][0].radius), center_x=sets["train"][0].center_x,
+                        center_y=sets["train"][0].center_y, frequency_hz=sets["train"][0].frequency_hz,
+                        n_rev=sets["train"][0].n_rev, t_ramp=sets["train"][0].t_ramp,
+                        rest=sets["train"][0].rest)  # fmt: skip
+    with pytest.raises(
+        ValueError, match="trajectory 1 of set 'test' is trajectory 0 of set 'train'"
+    ):
+        check_disjoint({"train": sets["train"], "test": [sets["test"][0], clone]})
+
+
+def test_content_hash_sees_motion_not_objects():
+    from flexjax.trajectories import trajectory_hash
+
+    assert trajectory_hash(PaperCircle()) == trajectory_hash(PaperCircle())
+    assert trajectory_hash(PaperCircle()) != trajectory_hash(PaperCircle(radius=0.0100001))
+    assert trajectory_hash(PaperCircle()) != trajectory_hash(PaperCircle(rest=0.31))
+
+
+def test_single_family_mix_and_bad_splits():
+    from flexjax.trajectories import TrajectoryMix, sample_trajectories
+
+    smooth = sample_trajectories("test", 0, 3, 1.301, TrajectoryMix.only("random_smooth"))
+    assert all(isinstance(t, RandomSmooth) and math.isclose(t.motion_time, 1.001) for t in smooth)
+    moves = sample_trajectories(
+        "test", 0, 3, 0.5,
+        TrajectoryMix.only("point_to_point", rest_s=0.3, p2p_move_s=(0.2, 0.2)),
+    )  # fmt: skip
+    assert all(isinstance(t, PointToPoint) and t.move_time == 0.2 and t.delay == 0 for t in moves)
+    with pytest.raises(ValueError, match="unknown split"):
+        sample_trajectories("held-out", 0, 3, 1.3)
+    with pytest.raises(ValueError, match="leaves no motion"):
+        sample_trajectories("train", 0, 3, 0.2)

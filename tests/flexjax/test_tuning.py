@@ -4,6 +4,7 @@ the gains file (round trip, refusals)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -15,23 +16,22 @@ import pytest
 
 import flexjax as fj
 from flexjax.control.emc import emc_gains, imsc_gains
-from flexjax.control.modal import ModalGains
-from flexjax.control.presets import PAPER_RATIOS, SIMULATION_WEIGHTING, paper_experiment_emc
+from flexjax.control.modal import ModalGains, modal_feedback
 from flexjax.gains_file import GainsFileError, load_gains, save_gains
+from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING, paper_experiment_emc
+from flexjax.randomize import DRAWN_LEAVES, PlantSpread, draw_many
+from flexjax.rollout import record_cost, rollout_batch
 from flexjax.tuning import (
     EMCTuning,
     IMSCTuning,
+    InitialDisturbance,
     OptimizerConfig,
-    PlantTolerances,
     RobustBatch,
-    ScenarioMix,
     WeightingTuning,
     build_batch,
-    draw_plants,
     make_loss,
     optimize,
     rollout_losses,
-    sample_trajectories,
 )
 
 pytest.importorskip("optax")
@@ -52,11 +52,11 @@ def tiny_trajectories(seed: int) -> list:
 
 
 def tiny_batch(params, constants, seed: int, n_plants: int = 2):
-    plants = draw_plants(constants, jax.random.key(seed), n_plants)
-    mix = ScenarioMix(disturbed_fraction=0.5)
+    plants = draw_many(jax.random.key(seed), constants, n_plants)
     return build_batch(
-        params.geometry, constants, tiny_trajectories(seed), plants, seed, HORIZON_S, mix
-    )
+        params.geometry, constants, tiny_trajectories(seed), plants, seed, HORIZON_S,
+        InitialDisturbance(fraction=0.5),
+    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -140,50 +140,22 @@ def test_init_refuses_gains_it_cannot_represent(constants, emc):
 # --------------------------------------------------------------------------- batches
 
 
-def test_plant_draws_stay_within_tolerances(constants):
-    tol = PlantTolerances()
-    plants = draw_plants(constants, jax.random.key(0), 64, tol)
-    for name, t in (
-        ("omega", tol.frequency),
-        ("zeta", tol.damping),
-        ("sensor_constant", tol.sensor_constant),
-        ("actuator_constant", tol.actuator_constant),
-    ):
-        ratio = np.asarray(getattr(plants, name)) / np.asarray(getattr(constants, name))
-        assert np.all(np.abs(ratio - 1) <= t + 1e-12), name
-        assert np.abs(ratio - 1).max() > 0.8 * t, name  # the draws use the range
-    np.testing.assert_array_equal(plants.sensor_matrix[5], constants.sensor_matrix)
-    np.testing.assert_array_equal(plants.v_saturation[7], constants.v_saturation)
-
-
-def test_trajectory_sets_are_seeded_and_of_one_length():
-    a = sample_trajectories(7, 10, 1.3, include_paper_circle=True)
-    b = sample_trajectories(7, 10, 1.3, include_paper_circle=True)
-    c = sample_trajectories(8, 10, 1.3)
-    assert len(a) == 10 and isinstance(a[0], fj.PaperCircle) and a[0].radius == 0.010
-    assert {type(t).__name__ for t in a} == {"PaperCircle", "RandomSmooth", "PointToPoint"}
-    assert all(math.isclose(t.duration, 1.3, abs_tol=1e-9) for t in a)
-    assert [fj.tuning.describe_trajectory(t) for t in a] == [
-        fj.tuning.describe_trajectory(t) for t in b
-    ]
-    assert [fj.tuning.describe_trajectory(t) for t in a] != [
-        fj.tuning.describe_trajectory(t) for t in c
-    ]
-
-
 def test_batch_members_use_their_own_plant(params, constants, batch):
     robust, members = batch
     assert robust.size == 4 and robust.n_samples == round(HORIZON_S / params.control_period)
-    plants = draw_plants(constants, jax.random.key(3), 2)
+    plants = draw_many(jax.random.key(3), constants, 2)
     trajectories = tiny_trajectories(3)
     for b, m in enumerate(members):
-        assert (m.scenario, m.plant) == (b // 2, b % 2)
-        np.testing.assert_array_equal(robust.constants.omega[b], plants.omega[m.plant])
-    scenario = fj.sample_motion(
+        assert (m.trajectory, m.plant) == (b // 2, b % 2)
+        for name in DRAWN_LEAVES:
+            drawn = getattr(plants, name)[m.plant]
+            np.testing.assert_array_equal(getattr(robust.constants, name)[b], drawn)
+    np.testing.assert_array_equal(robust.constants.sensor_matrix, constants.sensor_matrix)
+    motion = fj.sample_motion(
         trajectories[1], params.geometry, params.dt, params.substeps, duration=HORIZON_S
     )
-    plant = jax.tree.map(lambda x: x[1], plants)
-    np.testing.assert_allclose(robust.drive.dq[3], fj.rigid_drive(scenario, plant).dq, rtol=1e-12)
+    plant = plants.replace(**{name: getattr(plants, name)[1] for name in DRAWN_LEAVES})
+    np.testing.assert_allclose(robust.drive.dq[3], fj.rigid_drive(motion, plant).dq, rtol=1e-12)
     disturbed = np.abs(np.asarray(robust.initial_state.q_dot)).max(axis=(1, 2)) > 0
     assert disturbed.tolist() == [m.disturbed for m in members]
 
@@ -238,58 +210,61 @@ def test_checkpointed_and_plain_gradients_agree(emc, batch):
         np.testing.assert_allclose(other, flat[0], rtol=1e-11, atol=0)
 
 
-def test_draws_rollout_equals_fully_batched_rollout(emc, batch):
-    """`rollout_draws` (only ω, ζ, λ_s, λ_a batched) is `rollout_batch` with every
-    constants leaf batched: same losses, same gradients."""
+def _every_leaf_losses(gains, robust: RobustBatch):
+    """The members' losses with every leaf of the constants batched (B copies of the
+    shared ones): the slow, obvious way."""
+    stacked = robust.constants.replace(
+        **{
+            f.name: jnp.broadcast_to(getattr(robust.constants, f.name),
+                                     (robust.size, *jnp.shape(getattr(robust.constants, f.name))))
+            for f in dataclasses.fields(robust.constants)
+            if not f.metadata.get("static") and f.name not in DRAWN_LEAVES
+        }
+    )  # fmt: skip
+    result = rollout_batch(
+        stacked, robust.drive, modal_feedback, gains, gains.init_state(), robust.initial_state,
+        record_cost, in_axes={"constants": 0, "drive": 0, "initial_state": 0},
+    )  # fmt: skip
+    return jnp.sum(result.recorded, axis=-1)
+
+
+def test_drawn_leaves_batch_equals_every_leaf_batched(emc, batch):
+    """`rollout_losses` (only the drawn leaves batched, the rest shared) equals the same
+    rollouts with every constants leaf batched: same losses, same gradients."""
     robust, _ = batch
-    every = RobustBatch(
-        constants=robust.constants,
-        drive=robust.drive,
-        initial_state=robust.initial_state,
-        varying=None,
-    )
     tuning = EMCTuning()
     params = jax.tree.map(lambda x: x + 0.5, tuning.init(emc))
-    for ck in (None, CHECKPOINT):
-        loss = make_loss(tuning, emc, checkpoint_every=ck)
-        fast = jax.jit(jax.value_and_grad(loss))(params, robust)
-        slow = jax.jit(jax.value_and_grad(loss))(params, every)
-        np.testing.assert_allclose(fast[0], slow[0], rtol=1e-13)
-        for a, b in zip(jax.tree.leaves(fast[1]), jax.tree.leaves(slow[1]), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-17)
-    np.testing.assert_allclose(
-        jax.jit(rollout_losses)(emc, robust), jax.jit(rollout_losses)(emc, every), rtol=1e-13
-    )
+
+    def slow(p):
+        return jnp.mean(_every_leaf_losses(tuning.gains(p, emc), robust))
+
+    fast = jax.jit(jax.value_and_grad(make_loss(tuning, emc)))(params, robust)
+    reference = jax.jit(jax.value_and_grad(slow))(params)
+    np.testing.assert_allclose(fast[0], reference[0], rtol=1e-13)
+    for a, b in zip(jax.tree.leaves(fast[1]), jax.tree.leaves(reference[1]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-17)
 
 
-def test_draws_rollout_with_substeps(params, emc):
-    """Two plant steps per control period: `rollout_draws` still equals `rollout_batch`."""
+def test_drawn_leaves_batch_with_substeps(params, emc):
+    """Two plant steps per control period: still equal to every leaf batched."""
     slow_control = params.replace(control_period=2 * params.dt)
     constants = fj.model_constants(slow_control)
     robust, _ = tiny_batch(slow_control, constants, seed=5)
     assert robust.n_samples == round(HORIZON_S / slow_control.control_period)
     gains = emc_gains(constants, jnp.asarray(PAPER_RATIOS), weighting=SIMULATION_WEIGHTING)
-    every = robust.replace(varying=None)
     np.testing.assert_allclose(
-        jax.jit(rollout_losses)(gains, robust), jax.jit(rollout_losses)(gains, every), rtol=1e-13
+        jax.jit(rollout_losses)(gains, robust),
+        jax.jit(_every_leaf_losses)(gains, robust),
+        rtol=1e-13,
     )
-
-
-def test_draws_may_vary_only_in_the_named_leaves(params, constants):
-    plants = draw_plants(constants, jax.random.key(0), 2)
-    plants = plants.replace(g0=plants.g0.at[1].multiply(1.01))
-    with pytest.raises(ValueError, match="differ in 'g0'"):
-        build_batch(params.geometry, constants, tiny_trajectories(0), plants, 0, HORIZON_S)
-    with pytest.raises(ValueError, match="unknown constants leaves"):
-        fj.tuning.check_varying(plants, ("omega", "stiffness"))
 
 
 def test_shared_drive_batch(params, constants, emc):
-    scenario = fj.sample_motion(
+    motion = fj.sample_motion(
         tiny_trajectories(0)[0], params.geometry, params.dt, params.substeps, duration=HORIZON_S
     )
-    drive = fj.rigid_drive(scenario, constants)
-    plants = draw_plants(constants, jax.random.key(1), 3, PlantTolerances(0, 0, 0, 0))
+    drive = fj.rigid_drive(motion, constants)
+    plants = draw_many(jax.random.key(1), constants, 3, PlantSpread.none())
     state = fj.PlantState(q=jnp.zeros((3, 3, 5)), q_dot=jnp.zeros((3, 3, 5)))
     shared = RobustBatch(constants=plants, drive=drive, initial_state=state, shared_drive=True)
     losses = jax.jit(rollout_losses)(emc, shared)
