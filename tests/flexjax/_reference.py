@@ -17,7 +17,7 @@ from scipy.optimize import brentq
 
 from flexjax.rollout import rollout
 
-rollout_jit = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))
+rollout_jit = jax.jit(rollout, static_argnames=("controller", "record", "unroll", "weights"))
 
 # Values printed in MODEL.md.
 MODEL_EXACT_ROOTS = (3.926602, 7.068583, 10.210176, 13.351769, 16.493361)

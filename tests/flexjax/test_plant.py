@@ -264,7 +264,7 @@ def test_centrifugal_softening_lowers_the_frequency(fraction, tolerance):
 def test_measurements_follow_eq_15_and_mode_shapes():
     """Recorded sensor voltages are V_s = λ_s A_s q (eq. 15) with A_s from the 10 mm patch
     ends, the exact rate λ_s A_s q̇ reaches the controller, and w_patch = Σ_j Y_j(x_k) q_j."""
-    from flexjax.control import Measurement  # noqa: F401  (documented protocol type)
+    from flexjax.loop import Measurement  # noqa: F401  (documented protocol type)
 
     constants = model_constants(PlantParams())
     rng = np.random.default_rng(4)

@@ -359,6 +359,32 @@ def test_substeps_with_constant_voltage_match_single_steps():
     )
 
 
+def test_the_cost_lives_on_the_plant_grid():
+    """A period's cost is the sum over its plant steps of c · dt: a 2-substep rollout's
+    costs equal the pairwise sums of the costs of a 1-substep rollout under the same held
+    voltages, and they are the objective's rate at each plant step's start times dt."""
+    from flexjax.objective import ObjectiveWeights, cost_rate
+    from flexjax.rollout import record_trace
+
+    weights = ObjectiveWeights(effort=0.2)
+    constants_2 = model_constants(PlantParams(control_period=2e-4))
+    constants_1 = model_constants(PlantParams())
+    voltage = jnp.full((3, 3), 40.0)
+
+    def both(constants, sample):
+        return record_trace(constants, sample), sample.cost, sample.since_stop
+
+    run = functools.partial(rollout_jit, controller_params=voltage, record=both, weights=weights)
+    _, cost_2, _ = run(constants_2, _drive(constants_2, substeps=2), constant_voltage).recorded
+    trace, cost_1, since = run(constants_1, _drive(constants_1), constant_voltage).recorded
+    np.testing.assert_allclose(cost_2, cost_1.reshape(-1, 2).sum(axis=1), rtol=1e-11)
+    rates = jax.vmap(
+        lambda q, q_dot, v, t: cost_rate(weights, constants_1, q, q_dot, v, v, t)
+    )(trace.q, trace.q_dot, trace.v_act, since)
+    np.testing.assert_allclose(cost_1, rates * constants_1.dt, rtol=1e-13)
+    assert float(jnp.min(cost_1)) > 0
+
+
 def _loss(constants, drive, gains, state, g_v):
     result = rollout(
         constants,

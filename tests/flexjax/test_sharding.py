@@ -21,9 +21,8 @@ SCRIPT = textwrap.dedent(
     import flexjax as fj
     from flexjax.control import emc_gains, modal_feedback
     from flexjax.presets import PAPER_RATIOS
-    from flexjax.objective import CostRecord
     from flexjax.plant import PlantState
-    from flexjax.rollout import rollout_batch
+    from flexjax.rollout import record_cost, rollout_batch
 
     assert len(jax.devices()) == 2, jax.devices()
     mesh = Mesh(np.array(jax.devices()), ("batch",))
@@ -37,12 +36,12 @@ SCRIPT = textwrap.dedent(
     many = jax.tree.map(lambda x: jnp.stack([x * (1 + 0.1 * k) for k in range(6)]), gains)
 
     def run(mesh_, g):
-        out = rollout_batch(c, drive, modal_feedback, g, None, state, batched=("initial_state", "controller_params"), mesh=mesh_)
+        out = rollout_batch(c, drive, modal_feedback, g, None, state, in_axes={"initial_state": 0, "controller_params": 0}, mesh=mesh_)
         return out.recorded.q, out.state.q_dot
 
     def loss(x, mesh_):
         g = many.replace(g_v=many.g_v * x)
-        out = rollout_batch(c, drive, modal_feedback, g, None, state, CostRecord(), batched=("initial_state", "controller_params"), mesh=mesh_)
+        out = rollout_batch(c, drive, modal_feedback, g, None, state, record_cost, in_axes={"initial_state": 0, "controller_params": 0}, mesh=mesh_)
         return jnp.mean(jnp.sum(out.recorded, axis=-1))
 
     a = jax.jit(lambda g: run(mesh, g))(many)
@@ -59,7 +58,7 @@ SCRIPT = textwrap.dedent(
     from tests.flexjax.test_rollout import HELD_TWICE
     held0 = (jnp.asarray(0), jnp.zeros((3, 3)))
     held = [
-        jax.jit(lambda g: rollout_batch(c, drive, HELD_TWICE, g, held0, None, batched=("controller_params",), mesh=m).recorded.q)(many)
+        jax.jit(lambda g: rollout_batch(c, drive, HELD_TWICE, g, held0, None, in_axes={"controller_params": 0}, mesh=m).recorded.q)(many)
         for m in (mesh, None)
     ]
     np.testing.assert_allclose(np.asarray(held[0]), np.asarray(held[1]), rtol=1e-12, atol=1e-20)
@@ -83,8 +82,9 @@ TUNING_SCRIPT = textwrap.dedent(
     import flexjax as fj
     from flexjax.control.emc import emc_gains
     from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
+    from flexjax.randomize import DRAWN_LEAVES, draw_many
     from flexjax.tuning import (
-        EMCTuning, RobustBatch, ScenarioMix, build_batch, draw_plants, make_loss, shard_batch,
+        EMCTuning, InitialDisturbance, RobustBatch, build_batch, make_loss, shard_batch,
     )
 
     assert len(jax.devices()) == 2, jax.devices()
@@ -98,13 +98,12 @@ TUNING_SCRIPT = textwrap.dedent(
         fj.PointToPoint(start=jnp.asarray(home), end=end, move_time=0.01, rest=0.01),
         fj.RandomSmooth.sample(jax.random.key(1), motion_time=0.015, t_window=0.005, rest=0.005),
     ]
-    plants = draw_plants(c, jax.random.key(2), 2)
-    mix = ScenarioMix(disturbed_fraction=0.5)
-    draws, _ = build_batch(params.geometry, c, trajectories, plants, 3, 0.02, mix)  # B = 4
+    plants = draw_many(jax.random.key(2), c, 2)
+    draws, _ = build_batch(params.geometry, c, trajectories, plants, 3, 0.02, InitialDisturbance(0.5))  # B = 4
     drive = jax.tree.map(lambda x: x[0], draws.drive)
-    shared = RobustBatch(  # every constants leaf batched, one replicated drive
+    shared = RobustBatch(  # one replicated drive
         constants=draws.constants, drive=drive, initial_state=draws.initial_state,
-        shared_drive=True, varying=None,
+        shared_drive=True,
     )
     emc = emc_gains(c, jnp.asarray(PAPER_RATIOS), weighting=SIMULATION_WEIGHTING)
     tuning = EMCTuning()
@@ -133,7 +132,11 @@ TUNING_SCRIPT = textwrap.dedent(
     np.testing.assert_allclose(got[0], ref[0], rtol=1e-14)
     np.testing.assert_allclose(got[1], ref[1], rtol=1e-14, atol=0)
     # B = 3 on 2 devices is refused, naming both numbers.
-    odd = jax.tree.map(lambda v: v[:3], draws)
+    odd = draws.replace(
+        constants=draws.constants.replace(**{k: getattr(draws.constants, k)[:3] for k in DRAWN_LEAVES}),
+        drive=jax.tree.map(lambda v: v[:3], draws.drive),
+        initial_state=jax.tree.map(lambda v: v[:3], draws.initial_state),
+    )
     for call in (lambda: make_loss(tuning, emc, mesh=mesh)(x, odd), lambda: shard_batch(odd, mesh)):
         try:
             call()
