@@ -144,9 +144,7 @@ class EnvConfig:
         if not isinstance(self.scenario_seed, (int, np.integer)):
             raise ValueError(f"scenario_seed must be an integer, got {self.scenario_seed!r}")
         if self.scenario_split not in SPLITS:
-            raise ValueError(
-                f"scenario_split must be one of {SPLITS}, got {self.scenario_split!r}"
-            )
+            raise ValueError(f"scenario_split must be one of {SPLITS}, got {self.scenario_split!r}")
         _finite("dt", self.dt, 0.0, 1.0, closed_low=False)
         _finite("control_period", self.control_period, 0.0, 10.0, closed_low=False)
         _finite("saturation", self.saturation, 0.0, 1e4, closed_low=False)
@@ -236,7 +234,9 @@ class EnvConfig:
         constants = select_links(full, self.links)
         trajectories = self.trajectories(dtype)
         spread = self.spread()
-        pool, rest_s = build_pool(trajectories, plant, full, self.links, randomized=not spread.is_zero)
+        pool, rest_s = build_pool(
+            trajectories, plant, full, self.links, randomized=not spread.is_zero
+        )
         n_steps = pool.rho_dd.shape[1] - 1
         params = EnvParams(
             constants=constants,
@@ -312,4 +312,3 @@ def build_pool(
     )
     rest_s = max(float(t.duration) - float(t.motion_time) for t in trajectories)
     return pool, rest_s
-

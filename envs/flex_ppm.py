@@ -183,6 +183,13 @@ class FlexPPMEnv(gym.Env):
             raise RuntimeError("call reset() first")
         return self.program.unpack(*self._state)
 
+    def set_state(self, state: F.EnvState) -> None:
+        """Continue the episode from `state` (privileged: for tests and diagnostics)."""
+        if self._state is None:
+            raise RuntimeError("call reset() first")
+        self._state = tuple(self.program.flat.pack(state))
+        self._n = int(state.step)
+
     def _frame(self) -> np.ndarray:
         if self._shapes is None:
             plant = self.plant_params
@@ -210,4 +217,3 @@ class FlexPPMEnv(gym.Env):
             simulated=self.links,
             exaggeration=DEFAULT_EXAGGERATION,
         )
-

@@ -163,7 +163,9 @@ def reset(
     if scenario is not None:
         given = jnp.asarray(scenario, jnp.int32)
         index = jnp.where(given >= 0, jnp.minimum(given, pool.n_scenarios - 1), index)
-    drawn = EpisodePlant.draw(k_plant, params.constants, params.spread) if params.randomized else None
+    drawn = (
+        EpisodePlant.draw(k_plant, params.constants, params.spread) if params.randomized else None
+    )
     state = EnvState(
         plant_state=PlantState.zeros(params.constants),
         sensors=jnp.zeros((params.history, *params.constants.sensor_matrix.shape[:2])),
@@ -230,4 +232,3 @@ def step(
     }
     state = state.replace(plant_state=new, sensors=sensors, step=next_step)
     return obs, state, reward, terminated, truncated, info
-

@@ -162,4 +162,3 @@ def observation_layout(params: EnvParams) -> dict[str, slice]:
         "phase": slice(n_sensor, n_sensor + 2),
         "accel": slice(n_sensor + 2, n_sensor + 5),
     }
-

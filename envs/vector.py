@@ -215,7 +215,9 @@ class FlexPPMVectorEnv(VectorEnv):
             reasons = np.full(n, None, dtype=object)
             for i in np.flatnonzero(terminated):
                 row = dict(zip(SCALAR_INFO, host[i, lay.scalars].tolist(), strict=True))
-                reasons[i] = termination_reason(int(row["divergence"]), row["w_patch_max"], row["t"])
+                reasons[i] = termination_reason(
+                    int(row["divergence"]), row["w_patch_max"], row["t"]
+                )
             info["termination_reason"] = reasons
             info["_termination_reason"] = terminated.copy()
         if same_step and done.any():

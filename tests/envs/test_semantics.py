@@ -12,7 +12,9 @@ import envs
 import flexjax as fj
 from envs import functional as F
 from flexjax.control import constant_voltage
-from flexjax.objective import CostRecord
+from flexjax.drive import sample_motion
+from flexjax.rollout import record_cost
+from flexjax.trajectories import TrajectoryMix, sample_trajectories
 from tests.envs.conftest import SHORT
 
 
@@ -33,6 +35,8 @@ def test_seeded_reset_is_deterministic_and_seeds_differ():
 
 
 def test_random_smooth_pool_is_seeded():
+    """The pool is `flexjax.trajectories.sample_trajectories` of (split, seed): the same
+    arguments give the same pool, another seed or split another one."""
     kwargs = dict(
         scenario="random-smooth",
         scenario_pool=4,
@@ -41,14 +45,24 @@ def test_random_smooth_pool_is_seeded():
     env = envs.make("flexjax/FlexPPMLink1-v0", **kwargs)
     scenarios = {env.reset(seed=s)[1]["scenario"] for s in range(12)}
     assert len(scenarios) > 1  # resets pick different pool members
-    same = envs.make("flexjax/FlexPPMLink1-v0", **kwargs)
-    np.testing.assert_array_equal(env.unwrapped.params.pool.rows, same.unwrapped.params.pool.rows)
-    held_out = envs.make("flexjax/FlexPPMLink1-v0", **kwargs, scenario_seed=1)
-    assert not np.array_equal(env.unwrapped.params.pool.rows, held_out.unwrapped.params.pool.rows)
+    mix = TrajectoryMix.only("random_smooth", rest_s=0.01, smooth_window_s=0.01)
+    base = env.unwrapped
+    plant = base.plant_params
+    for split, seed in (("train", 0), ("train", 1), ("validation", 0)):
+        e = envs.make("flexjax/FlexPPMLink1-v0", **kwargs, scenario_seed=seed, scenario_split=split)
+        want = sample_trajectories(split, seed, 4, 0.05 + 0.01, mix)
+        for got, w in zip(e.unwrapped.trajectories, want, strict=True):
+            for name in ("amplitude", "frequency_hz", "phase", "home"):
+                np.testing.assert_array_equal(getattr(got, name), getattr(w, name))
+        rho_dd = [sample_motion(t, plant.geometry, plant.dt, plant.substeps).samples.rho_dd
+                  for t in want]  # fmt: skip
+        np.testing.assert_allclose(e.unwrapped.params.pool.rho_dd, np.stack(rho_dd), rtol=1e-13)
+        same = (split, seed) == ("train", 0)
+        assert np.array_equal(e.unwrapped.params.pool.drive.dq, base.params.pool.drive.dq) == same
+        e.close()
     obs, info = env.reset(seed=0, options={"scenario": 2})
     assert info["scenario"] == 2
-    for e in (env, same, held_out):
-        e.close()
+    env.close()
 
 
 def test_actions_outside_the_box_are_clipped(short_env):
@@ -73,7 +87,8 @@ def test_non_finite_actions_raise_naming_the_entries(short_env):
 
 
 def _library_cost(volts, duration):
-    """The tuning loss of the paper circle under constant `volts`, in flexjax (T = dt)."""
+    """The loss rate of the paper circle under constant `volts` per plant step, in flexjax
+    (T = dt: one plant step per control sample)."""
     params = fj.PlantParams()
     constants = fj.model_constants(params)
     scenario = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, 1)
@@ -81,7 +96,7 @@ def _library_cost(volts, duration):
         lambda x: x[: int(round(duration / params.dt))], fj.rigid_drive(scenario, constants)
     )
     rollout = jax.jit(fj.rollout, static_argnames=("controller", "record", "unroll"))
-    result = rollout(constants, drive, constant_voltage, jnp.asarray(volts), record=CostRecord())
+    result = rollout(constants, drive, constant_voltage, jnp.asarray(volts), record=record_cost)
     return np.asarray(result.recorded)
 
 
@@ -128,7 +143,7 @@ def test_divergence_terminates_with_the_reason(short_env):
     short_env.reset(seed=0)
     state = base.state()
     blown = state.replace(plant_state=state.plant_state.replace(q=state.plant_state.q + 0.02))
-    base._carry = base.program.with_state(base._carry, blown)
+    base.set_state(blown)
     obs, reward, terminated, truncated, info = short_env.step(np.zeros(9, np.float32))
     assert terminated and not truncated
     assert "patch deflection" in info["termination_reason"] and info["w_patch_max"] > 5e-3
