@@ -259,9 +259,11 @@ class FlexPPMVectorEnv(VectorEnv):
             kwargs = {f.name: getattr(self.config, f.name) for f in dataclasses.fields(self.config)}
             self._render_env = FlexPPMEnv(render_mode="rgb_array", **kwargs)
         env = self._render_env
+        env.reset(seed=0)  # a started episode, whose state each frame replaces
+        states = self.state()
         frames = []
         for i in range(self.num_envs):
-            env._state = (self._floats[i], self._ints[i])
+            env.set_state(jax.tree.map(lambda x, i=i: x[i], states))
             frames.append(env.render())
         return tuple(frames)
 
