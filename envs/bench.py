@@ -1,29 +1,24 @@
-"""Benchmark keys of the Gymnasium environments (issue 5), for `flexjax.bench`.
+"""Speed keys of the Gymnasium environments (`python -m train.bench` prints them with the
+rest; `python -m envs.bench [--quick]` alone).
 
 `bench_keys()` measures, in JAX's current dtype:
 
 - `env_step_us`: one `env.step` of `gymnasium.make("flexjax/FlexPPM-v0")` (all wrappers
   that `make` adds), a fixed action, resets excluded from the timed steps;
 - `pendulum_step_us`: the same loop on `Pendulum-v1`;
-- `env_step_ratio_vs_pendulum`: their ratio (issue target ≤ 2);
+- `env_step_ratio_vs_pendulum`: their ratio;
 - `vector_env_steps_per_s`: environment steps per second of
-  `gymnasium.make_vec(..., num_envs=256, vectorization_mode="vector_entry_point")`
-  (issue target ≥ 1e6), the median over `VECTOR_PROCESSES` fresh Python processes
-  (one in quick mode), each process's figure in `vector_env_steps_per_s_runs`;
-- `env_dtype`: the plant's float type these were measured in (JAX's default float:
-  "float32", or "float64" where x64 is enabled; observations and actions are float32
-  either way).
+  `gymnasium.make_vec(..., num_envs=256, vectorization_mode="vector_entry_point")`, the
+  median over `VECTOR_PROCESSES` fresh Python processes (one in quick mode), each
+  process's figure in `vector_env_steps_per_s_runs`;
+- `env_dtype`: the plant's float type these were measured in (observations and actions
+  are float32 either way).
 
-The machine may be shared: each timing is the best (minimum) mean over many short
-windows, and the two single-env loops alternate window by window, so that a burst of
-load elsewhere slows both sides of the ratio rather than one. The vector figure varies more
-between processes than between windows of one process: on the 2-core development VM
-(float64) two measurements in one process gave 0.88 and 0.83e6, in another 1.33 and
-1.35e6, and processes ranged over 0.83–1.35e6, whether or not the plant benchmark had
-run before in the same process (three pairs); the cause was not found (thread
-placement, most likely). Hence the median over fresh processes. Gymnasium is imported
-lazily: without it, `bench_keys` raises ImportError, which the caller reports as
-skipped.
+Each timing is the best (minimum) mean over many short windows, and the two single-env
+loops alternate window by window, so that a burst of load elsewhere slows both sides of
+the ratio rather than one. The vector figure varies more between processes than between
+windows of one process (`docs/performance.md`), hence the median over fresh processes.
+Gymnasium is imported lazily: without it, `bench_keys` raises ImportError.
 """
 
 from __future__ import annotations
