@@ -175,12 +175,12 @@ def _full_axes(prefix: Any, tree: Any) -> Any:
     broadcast to one axis per leaf of `tree`."""
 
     def expand(axis, subtree):
-        if axis not in (0, None):
+        if not (axis is None or (type(axis) is int and axis == 0)):
             raise ValueError(f"in_axes entries must be 0 or None, got {axis!r}")
         return jax.tree.map(lambda _: axis, subtree)
 
     try:
-        return jax.tree.map(expand, prefix, tree, is_leaf=lambda x: x is None or x == 0)
+        return jax.tree.map(expand, prefix, tree, is_leaf=lambda x: x is None or isinstance(x, int))
     except ValueError as error:
         raise ValueError(f"in_axes {prefix!r} is not a prefix of the input: {error}") from None
 
