@@ -70,6 +70,7 @@ __all__ = [
     "evaluate",
     "make_member_set",
     "make_suite",
+    "member_trajectories",
     "run_classical",
     "run_policy",
     "set_metrics",
@@ -114,8 +115,10 @@ class HarnessConfig:
                 raise ValueError(f"{name} must be an integer ≥ 0, got {value!r}")
         if not (isinstance(self.sensor_noise, (int, float)) and 0 <= self.sensor_noise < 1e3):
             raise ValueError(f"sensor_noise must be a σ in volts ≥ 0, got {self.sensor_noise!r}")
-        if not isinstance(self.seed, int):
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise ValueError(f"seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.spread, PlantSpread):
+            raise ValueError(f"spread must be a flexjax.randomize.PlantSpread, got {self.spread!r}")
         self.plant_params()  # validates dt, control_period, r_sim, saturation
 
     def plant_params(self) -> PlantParams:
@@ -233,11 +236,10 @@ def _broadcast_plants(nominal: ModelConstants, n: int) -> ModelConstants:
     )  # fmt: skip
 
 
-def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
-    """The member sets of `config` (deterministic in its seed)."""
-    params = config.plant_params()
-    dtype = jnp.result_type(float)
-    nominal = model_constants(params, dtype=dtype)
+def member_trajectories(config: HarnessConfig = HarnessConfig(), dtype=None) -> dict[str, list]:
+    """The trajectories of each set of `config` (set name → list, possibly empty): the
+    paper circle and draws of the sampler's "test" split with `config.seed`."""
+    dtype = dtype or jnp.result_type(float)
     circle = PaperCircle()
     # Random smooth members share the paper circle's timing (motion 1.001 s, rest 0.3 s),
     # so that the perturbed set can mix both in one batch.
@@ -250,18 +252,28 @@ def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
         "test", config.seed, config.n_point_to_point, move + rest,
         TrajectoryMix.only("point_to_point", rest_s=rest, p2p_move_s=(move, move)), dtype=dtype,
     )  # fmt: skip
-    perturbed_traj = [circle, *smooth][: config.n_perturbed]
-    perturbed_traj += [circle] * (config.n_perturbed - len(perturbed_traj))
+    perturbed = [circle, *smooth][: config.n_perturbed]
+    perturbed += [circle] * (config.n_perturbed - len(perturbed))
+    return {
+        "paper_circle": [circle],
+        "random_smooth": smooth,
+        "point_to_point": p2p,
+        "perturbed": perturbed,
+    }
+
+
+def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
+    """The member sets of `config` (deterministic in its seed)."""
+    params = config.plant_params()
+    dtype = jnp.result_type(float)
+    nominal = model_constants(params, dtype=dtype)
+    trajectories = member_trajectories(config, dtype)
     plant_key = jax.random.fold_in(jax.random.key(config.seed), 2)
     plant_keys = jax.random.split(plant_key, max(config.n_perturbed, 1))[: config.n_perturbed]
     drawn = jax.vmap(lambda k: draw(k, nominal, config.spread))(plant_keys)
     drawn = nominal.replace(**{k: getattr(drawn, k) for k in DRAWN_LEAVES})
-    groups = [
-        ("paper_circle", [circle], None),
-        ("random_smooth", smooth, None),
-        ("point_to_point", p2p, None),
-        ("perturbed", perturbed_traj, drawn),
-    ]
+    groups = [(name, trajectories[name], None) for name in NOMINAL_SETS]
+    groups.append(("perturbed", trajectories["perturbed"], drawn))
     reset_root = jax.random.PRNGKey(config.seed + 3)
     sets, drives = [], {}
     for index, (name, trajectories, plants) in enumerate(groups):
@@ -271,9 +283,7 @@ def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
         perturbed = plants is not None
         plants = _broadcast_plants(nominal, n) if plants is None else plants
         keys = jax.random.split(jax.random.fold_in(reset_root, index), n)
-        members, drives[name] = make_member_set(
-            name, trajectories, plants, params, perturbed, keys
-        )
+        members, drives[name] = make_member_set(name, trajectories, plants, params, perturbed, keys)
         sets.append(members)
     r_ctrl = config.controlled_modes(nominal)
     return Suite(
@@ -368,19 +378,36 @@ def noise_keys(s: MemberSet) -> jax.Array:
     return jax.vmap(episode_key)(s.reset_keys)
 
 
-def _pad(tree: Any, size: int, multiple: int) -> Any:
+def _member_axes(constants: ModelConstants) -> ModelConstants:
+    """The in_axes of a set's plants: 0 on the drawn leaves (and on v_saturation where
+    each member has its own voltage limit), None on the shared ones."""
+    axes = draw_axes(constants)
+    if constants.v_saturation.ndim:  # a voltage limit per member
+        axes = axes.replace(v_saturation=0)
+    return axes
+
+
+def _pad(tree: Any, axes: Any, size: int, multiple: int) -> Any:
+    """`tree` with the leaves whose axis in `axes` (a prefix, as vmap's in_axes) is 0
+    padded along it from `size` to a multiple of `multiple` (repeating the last
+    member); shared leaves unchanged."""
     extra = -size % multiple
     if not extra:
         return tree
-    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]), tree)
+
+    def pad(axis, subtree):
+        if axis is None:
+            return subtree
+        return jax.tree.map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)]), subtree
+        )
+
+    return jax.tree.map(pad, axes, tree, is_leaf=lambda x: x is None)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "weights", "mesh"))
 def _classical(controller, weights, constants, drive, params, state, initial, noise, mesh=None):
-    axes = draw_axes(constants)
-    if constants.v_saturation.ndim:  # a voltage limit per member
-        axes = axes.replace(v_saturation=0)
-    in_axes = {"constants": axes, "drive": 0}
+    in_axes = {"constants": _member_axes(constants), "drive": 0}
     if initial is not None:
         in_axes["initial_state"] = 0
     if noise is not None:
@@ -396,7 +423,8 @@ def run_classical(
     suite: Suite, name: str, candidate: Classical, mesh: jax.sharding.Mesh | None = None
 ) -> Records:
     """Records of `candidate` on set `name`, batched on the plant (sharded over the mesh's
-    "batch" axis when given; the set is padded to a multiple of its size)."""
+    "batch" axis when given; the members are then padded to a multiple of the mesh's
+    device count, the shared plant leaves left as they are)."""
     s = suite.set(name)
     constants = s.constants
     limit = _member_limits(candidate.voltage_limit, s)
@@ -411,7 +439,8 @@ def run_classical(
         noise = SensorNoise(sigma=sigmas, key=noise_keys(s))
     inputs = (constants, suite.drives[name], s.initial_state, noise)
     if mesh is not None:
-        inputs = _pad(inputs, s.size, mesh.devices.size)  # whole shards
+        axes = (_member_axes(constants), 0, 0, 0)  # the members' leaves: whole shards
+        inputs = _pad(inputs, axes, s.size, mesh.devices.size)
     constants, drive, initial, noise = inputs
     recorded = _classical(
         candidate.controller, suite.config.weights, constants, drive, candidate.params,

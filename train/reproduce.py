@@ -39,15 +39,9 @@ from typing import Any
 
 import jax
 import numpy as np
-from flexjax.control.presets import (
-    EXPERIMENT_GAINS,
-    PAPER_RATIOS,
-    SIMULATION_WEIGHTING,
-    paper_simulation_emc,
-)
 
 import flexjax as fj
-from flexjax.control import make_controller, no_control
+from flexjax.control import no_control
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.poles import modal_state_matrix, mode_damping
 from flexjax.metrics import (
@@ -55,6 +49,13 @@ from flexjax.metrics import (
     probe_deflection,
     reference_from_uncontrolled,
     rollout_metrics,
+)
+from flexjax.presets import (
+    EXPERIMENT_GAINS,
+    PAPER_RATIOS,
+    SIMULATION_WEIGHTING,
+    make_controller,
+    paper_simulation_emc,
 )
 from flexjax.rollout import rollout
 

@@ -174,9 +174,7 @@ PROFILES: dict[tuple[str, bool], Profile] = {
 }
 
 
-def env_kwargs_for(
-    pool: int, split: tuple[str, int], randomize: bool = False
-) -> dict[str, Any]:
+def env_kwargs_for(pool: int, split: tuple[str, int], randomize: bool = False) -> dict[str, Any]:
     """`FlexPPMEnv` kwargs of a random-smooth pool of `pool` trajectories of the sampler's
     `split` = (split name, seed) (plant as `PLANT_KWARGS`)."""
     return {

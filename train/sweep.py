@@ -142,14 +142,12 @@ def main(argv: list[str] | None = None) -> int:
 
     # A script may set JAX's configuration; the library never does.
     jax.config.update("jax_enable_x64", True)
-    from flexjax.control.presets import PAPER_RATIOS
-
     import flexjax
     from flexjax.control import emc_gains, modal_feedback
     from flexjax.metrics import find_divergence
-    from flexjax.objective import CostRecord, sample_cost
     from flexjax.params import PlantParams
     from flexjax.plant import patch_deflection
+    from flexjax.presets import PAPER_RATIOS
     from flexjax.rollout import rollout_batch
 
     points = sweep_points(args)
@@ -170,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     trajectory = flexjax.PaperCircle(n_rev=args.n_rev, rest=args.rest)
     scenario = flexjax.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
     ratios = jnp.asarray(PAPER_RATIOS)
-    cost = CostRecord()
+    # The plants differ from the nominal one in ω and the amplifier limit only.
+    plant_axes = jax.tree.map(lambda _: None, nominal).replace(omega=0, v_saturation=0)
 
     def record(constants, sample):
         w = patch_deflection(constants, sample.state.q)
@@ -179,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             "w_max": jnp.max(jnp.abs(w)),
             "v_sq": jnp.sum(sample.v_act**2),
             "v_max": jnp.max(jnp.abs(sample.v_act)),
-            "cost": sample_cost(cost.weights, constants, sample),
+            "cost": sample.cost,  # the period's cost (the default objective)
             "finite": jnp.all(jnp.isfinite(sample.state.q))
             & jnp.all(jnp.isfinite(sample.state.q_dot)),
         }
@@ -187,14 +186,16 @@ def main(argv: list[str] | None = None) -> int:
     def evaluate(weighting, saturation, error):
         # The controller is designed on the nominal plant; the plant's frequencies are off.
         gains = jax.vmap(lambda lam: emc_gains(nominal, ratios, weighting=lam))(weighting)
-        plants = jax.vmap(
-            lambda s, e: nominal.replace(omega=nominal.omega * (1 + e), v_saturation=s)
-        )(saturation, error)
+        plants = nominal.replace(
+            omega=nominal.omega * (1 + error)[:, None, None],
+            v_saturation=saturation.astype(nominal.omega.dtype),
+        )
         # Rigid forcing depends on the plant's modes: integrate it per perturbed plant.
-        drives = jax.vmap(lambda c: flexjax.rigid_drive(scenario, c))(plants)
+        drives = jax.vmap(flexjax.rigid_drive, in_axes=(None, plant_axes))(scenario, plants)
+        in_axes = {"constants": plant_axes, "drive": 0, "controller_params": 0}
         return rollout_batch(
-            plants, drives, modal_feedback, gains, None, None, record,
-            batched=("constants", "drive", "controller_params"), mesh=mesh,
+            plants, drives, modal_feedback, gains, None, None, record, in_axes=in_axes,
+            mesh=mesh,
         ).recorded  # fmt: skip
 
     run = jax.jit(evaluate)

@@ -27,8 +27,8 @@ uses "estimated" velocity instead. Float64.
 Default profile: 1.3 s scenarios (1.0 s of motion, 0.3 s rest); training 12 scenarios
 × 2 plant draws = 24 rollouts, validation 6 × 2, held-out test 8 × 2; 50 Adam steps at
 learning rate 0.1 (cosine decay to 0.01), gradient norm clipped at 1, validation every 5
-steps (patience 4), `checkpoint_every` = 50. About 45 s on 2 CPU cores. `--quick`: 0.5 s
-scenarios, 4 / 2 / 3 rollouts, 6 steps (about 20 s).
+steps (patience 4), `checkpoint_every` = 50. About a minute on 2 CPU cores. `--quick`: 0.5 s
+scenarios, 4 / 2 / 3 rollouts, 6 steps (about 40 s).
 
 Writes the gains (`--out`, atomic JSON, `flexjax.gains_file`; load them with
 `python -m flexjax.simulate --gains FILE`), `loss_curve.png` and `table.md` beside it,
@@ -68,10 +68,15 @@ __all__ = [
     "Profile",
     "PROFILES",
     "bench_keys",
+    "build_batches",
     "build_parser",
+    "build_problem",
     "evaluate",
+    "held_out_suite",
     "main",
     "markdown_table",
+    "split_trajectories",
+    "tune_gains",
 ]
 
 DEFAULT_OUT = "results/tune/gains.json"
@@ -152,26 +157,42 @@ class Problem:
     spread: Any  # PlantSpread
 
 
-def build_batches(
-    profile: Profile, seed: int, params: Any, constants: Any
-) -> tuple[dict[str, Any], dict[str, list], dict[str, list], dict[str, list[str]]]:
-    """The training, validation and test batches of `profile` for the plant `constants`
-    (of `params`): trajectories of the sampler's split of that name, seed `seed`, times
-    plant draws of `flexjax.randomize` (MODEL.md §5's spread), half the members disturbed.
-    Raises ValueError if two sets share a trajectory (content hashes)."""
-    from flexjax.randomize import PlantSpread, draw_many
-    from flexjax.trajectories import TrajectoryMix, check_disjoint, sample_trajectories
-    from flexjax.tuning import InitialDisturbance, build_batch
-
-    mix = TrajectoryMix(rest_s=profile.rest_s)
-    sizes = {
+def _sizes(profile: Profile) -> dict[str, tuple[int, int]]:
+    """Split name → (trajectories, plant draws) of `profile`."""
+    return {
         "train": (profile.train_scenarios, profile.train_plants),
         "validation": (profile.validation_scenarios, profile.validation_plants),
         "test": (profile.test_scenarios, profile.test_plants),
     }
-    batches, members, trajectories = {}, {}, {}
-    for index, (name, (n_trajectories, n_plants)) in enumerate(sizes.items()):
-        trajectories[name] = sample_trajectories(name, seed, n_trajectories, profile.horizon_s, mix)
+
+
+def split_trajectories(profile: Profile, seed: int) -> dict[str, list]:
+    """The trajectories of the training, validation and test sets of `profile`: draws of
+    the sampler's split of that name with `seed` (`TrajectoryMix` with the profile's
+    rest)."""
+    from flexjax.trajectories import TrajectoryMix, sample_trajectories
+
+    mix = TrajectoryMix(rest_s=profile.rest_s)
+    return {
+        name: sample_trajectories(name, seed, n_trajectories, profile.horizon_s, mix)
+        for name, (n_trajectories, _) in _sizes(profile).items()
+    }
+
+
+def build_batches(
+    profile: Profile, seed: int, params: Any, constants: Any
+) -> tuple[dict[str, Any], dict[str, list], dict[str, list], dict[str, list[str]]]:
+    """The training, validation and test batches of `profile` for the plant `constants`
+    (of `params`): the trajectories of `split_trajectories`, times plant draws of
+    `flexjax.randomize` (MODEL.md §5's spread), half the members disturbed. Raises
+    ValueError if two sets share a trajectory (content hashes)."""
+    from flexjax.randomize import PlantSpread, draw_many
+    from flexjax.trajectories import check_disjoint
+    from flexjax.tuning import InitialDisturbance, build_batch
+
+    trajectories = split_trajectories(profile, seed)
+    batches, members = {}, {}
+    for index, (name, (_, n_plants)) in enumerate(_sizes(profile).items()):
         key = jax.random.fold_in(jax.random.key(seed), index)
         plants = draw_many(key, constants, n_plants, PlantSpread())
         batches[name], members[name] = build_batch(
@@ -391,7 +412,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the held-out table as JSON here")
     p.add_argument("--quick", action="store_true", help="tiny profile for CI (< 60 s)")
     p.add_argument(
-        "--seed", type=int, default=0, help="training seed (validation +1000, test +2000)"
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the sampler's train, validation and test splits and of the plant draws",
     )
     p.add_argument(
         "--parametrisation",

@@ -78,6 +78,10 @@ def test_saved_agent_reproduces_the_benchmarks_numbers(run):
             assert summary[key] == pytest.approx(expected, rel=1e-12, abs=1e-15), key
 
 
-def test_bad_arguments_exit_with_an_error(capsys):
-    assert benchmark.main(["--seed", "3", "--no-rl", "--no-tune"]) == 2
-    assert "test seeds" in capsys.readouterr().err
+def test_bad_arguments_exit_with_an_error(capsys, tmp_path):
+    """The harness's configuration is validated before any work: a negative noise σ is
+    refused by name (any seed is valid: the test split is one by its name)."""
+    out = tmp_path / "out"
+    assert benchmark.main(["--noise", "-0.005", "--no-rl", "--no-tune", "--out", str(out)]) == 2
+    assert "sensor_noise" in capsys.readouterr().err
+    assert not out.exists()

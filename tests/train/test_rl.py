@@ -19,6 +19,7 @@ pytest.importorskip("gymnasium")
 from stable_baselines3 import PPO  # noqa: E402
 
 from envs.functional import EnvConfig  # noqa: E402
+from flexjax.trajectories import trajectory_hash  # noqa: E402
 from train import rl  # noqa: E402
 
 RUN_FILES = (
@@ -80,16 +81,26 @@ def test_quick_ppo_writes_every_file(ppo_run):
     assert [e["timestep"] for e in metrics["evaluations"]] == [1024, 2048]
 
 
-def test_env_kwargs_are_plain_and_seeds_reserved(ppo_run):
+def test_env_kwargs_are_plain_and_pools_by_split(ppo_run):
+    """Training episodes draw from the sampler's "train" split, evaluations from its
+    "validation" split (the test split is the harness's; disjointness by content is
+    tests/train/test_harness.py's), as recorded in config.json."""
     config = json.loads((ppo_run / "config.json").read_text())
     kwargs, held_out = config["env_kwargs"], config["eval_env_kwargs"]
-    assert kwargs["scenario"] == "random-smooth" and kwargs["scenario_seed"] == rl.TRAIN_SEED
-    assert held_out["scenario_seed"] == rl.VALIDATION_SEED
+    assert kwargs["scenario"] == "random-smooth" and held_out["scenario"] == "random-smooth"
+    assert (kwargs["scenario_split"], kwargs["scenario_seed"]) == ("train", rl.TRAIN_POOL[1])
+    assert (held_out["scenario_split"], held_out["scenario_seed"]) == (
+        "validation",
+        rl.VALIDATION_POOL[1],
+    )
+    assert config["train_pool"] == list(rl.TRAIN_POOL)
+    assert config["validation_pool"] == list(rl.VALIDATION_POOL)
+    assert kwargs["scenario_pool"] == 4 and held_out["scenario_pool"] == 2  # the quick profile
     assert kwargs["action_scale"] == 20.0 and kwargs["control_period"] == 1e-3
-    EnvConfig(**kwargs)  # accepted as is
+    train_pool = EnvConfig(**kwargs).trajectories()  # accepted as is
+    eval_pool = EnvConfig(**held_out).trajectories()
+    assert not {trajectory_hash(t) for t in train_pool} & {trajectory_hash(t) for t in eval_pool}
     assert rl.load_policy(ppo_run).env_kwargs == kwargs
-    assert set(rl.RESERVED_SEEDS) == {rl.TRAIN_SEED, rl.VALIDATION_SEED}
-    assert max(rl.RESERVED_SEEDS) < 1000
 
 
 def test_same_seed_same_run(ppo_run, tmp_path):

@@ -60,10 +60,22 @@ def test_gains_file_records_the_run(run, constants):
     loaded = load_gains(gains, constants, r_ctrl=3)
     config = loaded.configuration
     assert loaded.name == "tuned_emc" and loaded.velocity == "ideal"
-    assert config["seeds"] == {"train": 0, "validation": 1000, "test": 2000}
+    # The sampler's three splits with the run's seed, disjoint by content.
+    assert config["seed"] == 0 and config["splits"] == ["train", "validation", "test"]
+    hashes = config["trajectory_hashes"]
+    quick = tune.PROFILES["quick"]
+    sizes = {k: len(v) for k, v in hashes.items()}
+    assert sizes == {
+        "train": quick.train_scenarios,
+        "validation": quick.validation_scenarios,
+        "test": quick.test_scenarios,
+    }
+    for a, b in (("train", "validation"), ("train", "test"), ("validation", "test")):
+        assert not set(hashes[a]) & set(hashes[b]), (a, b)
     assert config["velocity"] == "ideal" and config["dtype"] == "float64"
-    assert config["tolerances"] == {
-        "frequency": 0.05, "damping": 0.2, "sensor_constant": 0.1, "actuator_constant": 0.1,
+    # MODEL.md §5's plant spread.
+    assert config["plant_spread"] == {
+        "frequency": 0.05, "damping": 0.2, "sensor_gain": 0.1, "actuator_gain": 0.1,
     }  # fmt: skip
     assert (
         config["result"]["held_out"]["tuned_emc"]["loss"]
