@@ -7,7 +7,8 @@ microseconds of arithmetic per env step, so the wrappers hand JAX few arrays:
 
 - the state as two flat vectors (`Flat`): its floating leaves (plant state, sensor
   history, drawn plant) and its integer leaves (step, scenario, key) as uint32;
-- the pool as one flat vector, unravelled inside the jitted function;
+- the pool as its few large arrays (raveling them into one vector would make XLA copy
+  the slices it reads inside the plant loop, megabytes per step);
 - everything the host reads from a step (obs, reward, flags, `INFO_KEYS`) as one
   array (`HostLayout`).
 
@@ -108,19 +109,18 @@ class Compiled:
         self.num_envs = num_envs
         dtype = params.constants.omega.dtype  # of the host array: the plant's float
         small = params.replace(pool=None)
-        _, unravel_pool = ravel_pytree(params.pool)
         _, example = F.reset(jax.random.PRNGKey(0), params)
         self.flat = flat = Flat(example)
 
         def step(pool, floats, ints, action):
-            p = small.replace(pool=unravel_pool(pool))
+            p = small.replace(pool=pool)
             state = flat.unpack(floats, ints)
             key = jax.random.fold_in(state.key, state.step + 1)
             obs, state, reward, terminated, truncated, info = F.step(key, state, action, p)
             return *flat.pack(state), _host(obs, reward, terminated, truncated, info, dtype)
 
         def reset(pool, key, scenario):
-            p = small.replace(pool=unravel_pool(pool))
+            p = small.replace(pool=pool)
             obs, state = F.reset(key, p, scenario)
             zero = jnp.zeros((), dtype)
             info = {k: zero for k in SCALAR_INFO}
@@ -138,10 +138,6 @@ class Compiled:
         self.reset = jax.jit(reset)
         self.unpack = jax.jit(unpack)
 
-    @staticmethod
-    def flatten_pool(pool: F.ScenarioPool) -> jax.Array:
-        """The pool as the compiled functions take it (one vector)."""
-        return ravel_pytree(pool)[0]
 
 
 def _key(params: F.EnvParams, num_envs: int | None) -> Hashable:

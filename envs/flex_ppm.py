@@ -93,7 +93,7 @@ class FlexPPMEnv(gym.Env):
         self.episode_steps = p.n_steps
         self.program = compiled(p)
         self._layout = self.program.layout
-        self._pool = self.program.flatten_pool(p.pool)
+        self._pool = p.pool
         self._action_shape = (p.n_actions,)
         self._state: tuple[jax.Array, jax.Array] | None = None  # Flat (floats, ints)
         self._chain: jax.Array | None = None

@@ -8,6 +8,8 @@ episode, k plant steps per env step, K quadrature nodes per plant step.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 from jax import Array
 
@@ -52,11 +54,17 @@ class ScenarioPool:
     def n_scenarios(self) -> int:
         return self.rho_dd.shape[0]
 
-    def forcing(self, plant: Plant, weights: ForcingWeights | None, scenario: Array,
-                step: Array) -> Drive:  # fmt: skip
-        """The forcing (k, ...) of env step `step` of trajectory `scenario`."""
+    def forcing(
+        self, plant: Plant, weights: ForcingWeights | None, scenario: Array, step: Array
+    ) -> Drive | Callable[[Array], Drive]:
+        """The forcing of env step `step` of trajectory `scenario`, as
+        `flexjax.loop.control_step` takes it: a function of the plant step j (nominal
+        pool) or the period's `Drive` (k, ...), integrated for `plant` (randomised)."""
         if self.drive is not None:
-            return jax.tree.map(lambda x: x[scenario, step], self.drive)
+            # Read inside the plant loop, one plant step at a time: a batch of
+            # environments then reads the table where the step uses it instead of
+            # gathering a (B, k, ...) block first.
+            return lambda j: jax.tree.map(lambda x: x[scenario, step, j], self.drive)
         nodes = jax.tree.map(lambda x: x[scenario, step], self.nodes)
         return drive_of(nodes, plant.constants, weights)
 

@@ -105,7 +105,7 @@ class FlexPPMVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.program = compiled(params, num_envs)
         self._layout = self.program.layout
-        self._pool = self.program.flatten_pool(params.pool)
+        self._pool = params.pool
         flat = self.program.flat
         dtype = params.constants.omega.dtype
         self._floats = jnp.zeros((num_envs, flat.size), dtype)

@@ -136,7 +136,7 @@ def control_step(
     controller: Controller,
     controller_params: Any,
     state: LoopState,
-    forcing: Drive,
+    forcing: Drive | Callable[[Array], Drive],
     t: Array,
     noise: Array | None = None,
     weights: ObjectiveWeights = DEFAULT_WEIGHTS,
@@ -148,7 +148,10 @@ def control_step(
         controller: a `Controller`, with its `controller_params` and, in `state`, its
             state.
         state: the plant and controller states at the sample (time `t`).
-        forcing: the period's rigid forcing, k plant steps: leaves (k, ...).
+        forcing: the period's rigid forcing: a `Drive` of its k plant steps (leaves
+            (k, ...)), or a function of the plant step j ∈ [0, k) that returns step j's
+            `Drive` (leaves (...)), so that a caller reading a larger table (an env's
+            pool) reads it inside the loop, where the read fuses into the step.
         noise: the sample's sensor noise σ ε, (3, m) (`SensorNoise.draw`; None:
             noise-free).
         weights: the objective whose cost is summed over the period.
@@ -162,36 +165,30 @@ def control_step(
     v_act = jnp.clip(v_cmd, -constants.v_saturation, constants.v_saturation)
     force_per_mass = actuator_force(constants, v_act) / constants.modal_mass
 
-    def substep(carry, step_forcing: Drive):
-        s, cost, energy = carry
-        rate = cost_rate(weights, constants, s.q, s.q_dot, v_cmd, v_act, step_forcing.since_stop)
-        cost = cost + rate * constants.dt
-        energy = energy + jnp.sum(modal_energy(constants, s)) * constants.dt
-        s = plant_step(
-            plant.coefficients,
-            s,
-            force_per_mass,
-            step_forcing.dq,
-            step_forcing.dv,
-            step_forcing.beta_d_sq,
-            constants.dt,
-        )
-        return (s, cost, energy), None
+    read = forcing if callable(forcing) else (lambda j: jax.tree.map(lambda x: x[j], forcing))
 
-    zero = jnp.zeros((), constants.omega.dtype)
-    carry = (state.plant, zero, zero)
-    if forcing.dq.shape[0] == 1:
-        carry, _ = substep(carry, jax.tree.map(lambda x: x[0], forcing))
+    def substep(s: PlantState, j: Array) -> tuple[PlantState, tuple[Array, Array]]:
+        f = read(j)
+        rate = cost_rate(weights, constants, s.q, s.q_dot, v_cmd, v_act, f.since_stop)
+        energy = jnp.sum(modal_energy(constants, s))
+        s = plant_step(plant.coefficients, s, force_per_mass, f.dq, f.dv, f.beta_d_sq, constants.dt)
+        return s, (rate, energy)
+
+    if constants.substeps == 1:
+        next_plant, (rates, energies) = substep(state.plant, jnp.zeros((), jnp.int32))
     else:
-        carry, _ = jax.lax.scan(substep, carry, forcing)
-    next_plant, cost, energy = carry
+        steps = jnp.arange(constants.substeps)
+        next_plant, (rates, energies) = jax.lax.scan(substep, state.plant, steps)
+    # The period's sums on the plant grid: the cost c(t_j) dt of each plant step j.
+    cost = jnp.sum(rates) * constants.dt
+    energy = jnp.sum(energies) * constants.dt
     sample = Sample(
         state=state.plant,
         measurement=measurement,
         v_cmd=v_cmd,
         v_act=v_act,
         controller_state=controller_state,
-        since_stop=forcing.since_stop[0],
+        since_stop=read(jnp.zeros((), jnp.int32)).since_stop,
         cost=cost,
         vib_energy=energy,
     )

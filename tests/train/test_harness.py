@@ -345,12 +345,6 @@ def test_sensor_noise_reaches_both_paths(noisy):
     assert np.std(sensors[1:5]) > 0.1 * SIGMA / SENSOR_SCALE_V  # obs = V / 10 V
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="flexjax.loop.control_step: under shard_map (rollout_batch(mesh=...)) with more "
-    "than one plant step per control period, the substep scan's cost and energy carry "
-    "starts as an unvarying zero and comes out varying along the mesh axis (TypeError)",
-)
 def test_sharded_classical_path_equals_unsharded():
     """On 2 forced host devices, a mesh gives the same records (odd set sizes padded)."""
     script = textwrap.dedent(
