@@ -139,7 +139,6 @@ class Compiled:
         self.unpack = jax.jit(unpack)
 
 
-
 def _key(params: F.EnvParams, num_envs: int | None) -> Hashable:
     """Structure, shapes and the values of everything but the pool, and the pool's
     shapes: environments with equal keys compile the same functions."""

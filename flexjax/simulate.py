@@ -210,7 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     trajectory = _trajectory(args)
     constants = model_constants(params)
     try:
-        motion = sample_motion(trajectory, params.geometry, params.dt, params.substeps, args.duration)
+        motion = sample_motion(
+            trajectory, params.geometry, params.dt, params.substeps, args.duration
+        )
     except (UnreachableError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

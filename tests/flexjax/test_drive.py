@@ -172,4 +172,6 @@ def test_preview_reads_ahead_and_holds_the_end(params):
     window = preview(plan, jnp.asarray(5), 3)
     np.testing.assert_array_equal(window.rho_dd, plan.rho_dd[5:9])
     end = preview(plan, jnp.asarray(n - 2), 3)
-    np.testing.assert_array_equal(end.beta_dd, np.asarray(plan.beta_dd)[[n - 2, n - 1, n - 1, n - 1]])
+    np.testing.assert_array_equal(
+        end.beta_dd, np.asarray(plan.beta_dd)[[n - 2, n - 1, n - 1, n - 1]]
+    )

@@ -23,9 +23,9 @@ from flexjax import (
     ModalParams,
     PaperCircle,
     PlantParams,
-    sample_motion,
     model_constants,
     rigid_drive,
+    sample_motion,
 )
 from flexjax.control import no_control
 from flexjax.modes import paper_roots

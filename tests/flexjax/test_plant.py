@@ -14,9 +14,9 @@ from flexjax import (
     PlantParams,
     PlantState,
     PointToPoint,
-    sample_motion,
     model_constants,
     rigid_drive,
+    sample_motion,
 )
 from flexjax.control import ModalGains, constant_voltage, modal_feedback, no_control
 from flexjax.geometry import HOME_POSE

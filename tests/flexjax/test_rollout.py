@@ -25,6 +25,7 @@ DURATION = 0.03  # 300 plant steps: short, but with the 1 ms start ramp inside
 GEOMETRY = Geometry()
 BATCH = 3
 
+
 def rollout_batch_jit(constants, drive, controller, *args, in_axes=None, **kwargs):
     """`rollout_batch` under jit (controller, in_axes and the keyword arguments closed over)."""
 
@@ -177,7 +178,13 @@ def test_batched_everything_equals_loop(setup):
         controller_params=_stack(gains),
         controller_state=_stack(controller_states),
         initial_state=_stack(states),
-        in_axes={"constants": 0, "drive": 0, "controller_params": 0, "controller_state": 0, "initial_state": 0},
+        in_axes={
+            "constants": 0,
+            "drive": 0,
+            "controller_params": 0,
+            "controller_state": 0,
+            "initial_state": 0,
+        },
     )
     _assert_batch_equals_loop(batched, singles)
     np.testing.assert_array_equal(batched.controller_state[0], [300, 301, 301])
@@ -378,9 +385,9 @@ def test_the_cost_lives_on_the_plant_grid():
     _, cost_2, _ = run(constants_2, _drive(constants_2, substeps=2), constant_voltage).recorded
     trace, cost_1, since = run(constants_1, _drive(constants_1), constant_voltage).recorded
     np.testing.assert_allclose(cost_2, cost_1.reshape(-1, 2).sum(axis=1), rtol=1e-11)
-    rates = jax.vmap(
-        lambda q, q_dot, v, t: cost_rate(weights, constants_1, q, q_dot, v, v, t)
-    )(trace.q, trace.q_dot, trace.v_act, since)
+    rates = jax.vmap(lambda q, q_dot, v, t: cost_rate(weights, constants_1, q, q_dot, v, v, t))(
+        trace.q, trace.q_dot, trace.v_act, since
+    )
     np.testing.assert_allclose(cost_1, rates * constants_1.dt, rtol=1e-13)
     assert float(jnp.min(cost_1)) > 0
 
