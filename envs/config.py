@@ -17,7 +17,7 @@ from flexjax.constants import ModelConstants, model_constants
 from flexjax.drive import node_forcing, rigid_drive, sample_motion
 from flexjax.geometry import HOME_POSE
 from flexjax.objective import ObjectiveWeights
-from flexjax.params import ModalParams, PlantParams
+from flexjax.params import PlantParams
 from flexjax.plant import Plant
 from flexjax.randomize import PlantSpread
 from flexjax.trajectories import (
@@ -164,12 +164,7 @@ class EnvConfig:
 
     def plant_params(self) -> PlantParams:
         """The flexjax plant (all three links) at the env's control period."""
-        return PlantParams(
-            modal=ModalParams(r_sim=self.r_sim, r_ctrl=min(3, self.r_sim)),
-            dt=self.dt,
-            control_period=self.control_period,
-            v_saturation=self.saturation,
-        )
+        return PlantParams.timed(self.r_sim, self.dt, self.control_period, self.saturation)
 
     def spread(self) -> PlantSpread:
         """The plant spread drawn at each reset (zero: the nominal plant)."""
@@ -276,33 +271,24 @@ def build_pool(
         raise ValueError(f"the trajectories of a pool must share one duration, got {durations} s")
     n_c = lengths.pop() // k
 
-    def per_step(x):  # (N, ..., 3) → (N_c, k, ..., L)
-        x = jnp.asarray(x)[..., index]
+    def per_step(x, link_axis=None):  # (N, ...) → (N_c, k, ...), the env's links only
+        x = jnp.asarray(x)
+        if link_axis is not None:
+            x = jnp.take(x, index, axis=link_axis)
         return x.reshape(n_c, k, *x.shape[1:])
 
     drives, nodes = [], []
     for motion in motions:
         if randomized:
-            forcing = node_forcing(motion, full.guide_angle)
-            nodes.append(
-                forcing.replace(
-                    slider=per_step(forcing.slider),
-                    beta_dd=per_step(forcing.beta_dd),
-                    beta_d_sq=per_step(forcing.beta_d_sq),
-                    since_stop=forcing.since_stop.reshape(n_c, k),
-                )
-            )
+            forcing, out = node_forcing(motion, full.guide_angle), nodes
+            link_axes = {"slider": -1, "beta_dd": -1, "beta_d_sq": -1}
         else:
-            drive = rigid_drive(motion, full)
-            link = lambda x: jnp.asarray(x)[:, index].reshape(n_c, k, len(index), *x.shape[2:])  # noqa: E731
-            drives.append(
-                drive.replace(
-                    dq=link(drive.dq),
-                    dv=link(drive.dv),
-                    beta_d_sq=link(drive.beta_d_sq),
-                    since_stop=drive.since_stop.reshape(n_c, k),
-                )
-            )
+            forcing, out = rigid_drive(motion, full), drives
+            link_axes = {"dq": 1, "dv": 1, "beta_d_sq": 1}
+        fields = [f.name for f in dataclasses.fields(forcing)]
+        out.append(
+            forcing.replace(**{f: per_step(getattr(forcing, f), link_axes.get(f)) for f in fields})
+        )
     stack = lambda xs: None if not xs else jax.tree.map(lambda *x: jnp.stack(x), *xs)  # noqa: E731
     pool = ScenarioPool(
         drive=stack(drives),

@@ -56,13 +56,29 @@ def fresh_python(code: str, what: str) -> str:
     return out.stdout.strip().splitlines()[-1]
 
 
-def _best_time(fn, *args, repeats: int = 3) -> float:
+def best_time(fn, *args, repeats: int = 3) -> float:
+    """The shortest of `repeats` wall-clock times of `fn(*args)` (its result awaited), s."""
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - start)
     return min(times)
+
+
+def compiled_memory_mb(compiled) -> float | None:
+    """XLA's memory analysis of a compiled function, MiB: arguments + outputs +
+    temporaries − aliased (None where the backend gives none)."""
+    memory = compiled.memory_analysis()
+    if memory is None:
+        return None
+    total = (
+        memory.argument_size_in_bytes
+        + memory.output_size_in_bytes
+        + memory.temp_size_in_bytes
+        - memory.alias_size_in_bytes
+    )
+    return total / 2**20
 
 
 def workload(horizon_s: float = HORIZON_S):
@@ -124,7 +140,7 @@ def measure_plant(batches, devices: int = 1) -> dict:
         start = time.perf_counter()
         compiled = fn.lower(state0).compile()
         compile_s = time.perf_counter() - start
-        seconds = _best_time(compiled, state0)
+        seconds = best_time(compiled, state0)
         results[batch] = {
             "steps_per_s": batch * n_steps / seconds,
             "run_s": seconds,
@@ -176,8 +192,8 @@ def measure_speedups(devices: int, batches, repeats: int) -> dict:
         one_c, many_c = one.lower(state0).compile(), many.lower(state_sharded).compile()
         ratios[batch] = []
         for _ in range(repeats):
-            single_s = _best_time(one_c, state0, repeats=2)
-            sharded_s = _best_time(many_c, state_sharded, repeats=2)
+            single_s = best_time(one_c, state0, repeats=2)
+            sharded_s = best_time(many_c, state_sharded, repeats=2)
             ratios[batch].append(single_s / sharded_s)
         _log(f"  speedup at batch {batch}: " + ", ".join(f"{r:.2f}" for r in ratios[batch]))
     return ratios
@@ -250,8 +266,8 @@ def measure_grad(batch: int = 256) -> dict:
     both = jax.jit(jax.value_and_grad(loss))
     forward(x, state0).block_until_ready()
     jax.block_until_ready(both(x, state0))
-    t_forward = _best_time(forward, x, state0)
-    t_both = _best_time(both, x, state0)
+    t_forward = best_time(forward, x, state0)
+    t_both = best_time(both, x, state0)
     return {
         "grad_over_forward": t_both / t_forward,
         "grad_batch_size": batch,

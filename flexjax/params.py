@@ -297,6 +297,19 @@ class PlantParams:
         )
         self.patches.check_on_link(self.link.length)
 
+    @classmethod
+    def timed(
+        cls, r_sim: int, dt: float, control_period: float, v_saturation: float
+    ) -> PlantParams:
+        """The default machine with `r_sim` simulated modes (r_ctrl = min(3, r_sim)),
+        plant step `dt`, control period and amplifier limit (validated)."""
+        return cls(
+            modal=ModalParams(r_sim=r_sim, r_ctrl=min(3, r_sim)),
+            dt=dt,
+            control_period=control_period,
+            v_saturation=v_saturation,
+        )
+
     @property
     def substeps(self) -> int:
         """Plant steps per control period."""

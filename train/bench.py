@@ -21,37 +21,16 @@ import argparse
 import json
 import math
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flexjax.bench import best_time, compiled_memory_mb
+
 __all__ = ["apg_keys", "functional_env_keys", "main", "run"]
 
 APG_BATCH = 256
-
-
-def _best_time(fn, *args, repeats: int = 3) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
-def _memory_mb(compiled) -> float | None:
-    memory = compiled.memory_analysis()
-    if memory is None:
-        return None
-    total = (
-        memory.argument_size_in_bytes
-        + memory.output_size_in_bytes
-        + memory.temp_size_in_bytes
-        - memory.alias_size_in_bytes
-    )
-    return total / 2**20
 
 
 FUNCTIONAL_ENVS = 1024
@@ -106,8 +85,8 @@ def functional_env_keys(quick: bool = False) -> dict:
     jax.block_until_ready(env_run(keys))
     t_plant = t_env = math.inf
     for _ in range(1 if quick else 3):
-        t_plant = min(t_plant, _best_time(plant_run, rest, repeats=1))
-        t_env = min(t_env, _best_time(env_run, keys, repeats=1))
+        t_plant = min(t_plant, best_time(plant_run, rest, repeats=1))
+        t_env = min(t_env, best_time(env_run, keys, repeats=1))
     plant_steps = batch * params.n_steps * plant.substeps
     return {
         "functional_env_steps_per_s": batch * params.n_steps / t_env,
@@ -158,15 +137,15 @@ def apg_keys(quick: bool = False) -> dict:
     jax.block_until_ready(forward(policy, keys))
     jax.block_until_ready(both(policy, keys))
     repeats = 1 if quick else 3
-    t_forward = _best_time(forward, policy, keys, repeats=repeats)
-    t_both = _best_time(both, policy, keys, repeats=repeats)
+    t_forward = best_time(forward, policy, keys, repeats=repeats)
+    t_both = best_time(both, policy, keys, repeats=repeats)
     return {
         "apg_grad_over_forward": t_both / t_forward,
         "apg_forward_s": t_forward,
         "apg_value_and_grad_s": t_both,
         "apg_batch_size": batch,
         "apg_episode_steps": params.n_steps,
-        "apg_mem_mb": _memory_mb(both),
+        "apg_mem_mb": compiled_memory_mb(both),
     }
 
 

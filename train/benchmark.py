@@ -51,6 +51,7 @@ from flexjax.metrics import METRIC_KEYS
 
 __all__ = [
     "DEFAULT_OUT",
+    "check_test_members_unseen",
     "TABLE_KEYS",
     "build_parser",
     "classical_candidates",
@@ -167,6 +168,32 @@ def rl_candidates(
         }
         log(f"loaded {algo} from {path}")
     return out, meta
+
+
+def check_test_members_unseen(
+    suite: Any, profile_name: str | None, rl_meta: Mapping[str, Any]
+) -> dict[str, int]:
+    """Raise ValueError unless the suite's test members share no trajectory (by content,
+    `flexjax.trajectories.check_disjoint`) with anything a tuned or learned controller
+    trained or was selected on: tuning's training and validation sets of `profile_name`
+    (None: no tuning) and every agent's training and evaluation pools. Returns the number
+    of distinct trajectories on each side."""
+    from envs.functional import EnvConfig
+    from flexjax.trajectories import check_disjoint
+    from train.tune import PROFILES, split_trajectories
+
+    seen: list[Any] = []
+    if profile_name is not None:
+        sets = split_trajectories(PROFILES[profile_name], TUNING_SEED)
+        seen += sets["train"] + sets["validation"]
+    for meta in rl_meta.values():
+        config = meta["config"]
+        for key in ("env_kwargs", "eval_env_kwargs"):
+            if config.get(key):
+                seen += EnvConfig(**config[key]).trajectories()
+    test = [t for s in suite.sets for t in s.trajectories]
+    hashes = check_disjoint({"test": test, "training": seen})
+    return {name: len(set(values)) for name, values in hashes.items()}
 
 
 # --------------------------------------------------------------------------- tables
@@ -481,6 +508,10 @@ def main(argv: list[str] | None = None) -> int:
         agents, trained_here = {"ppo": Path(path)}, True
     policies, rl_meta = rl_candidates(agents, log) if agents else ({}, {})
     candidates.update(policies)
+    profile = None if args.no_tune else ("quick" if args.quick else "default")
+    unseen = check_test_members_unseen(suite, profile, rl_meta)
+    log(f"test members unseen in training: {unseen['test']} test trajectories against "
+        f"{unseen['training']} training and validation ones (content hashes)")  # fmt: skip
 
     mesh = None
     if args.devices:
@@ -554,6 +585,7 @@ def main(argv: list[str] | None = None) -> int:
         "per_set": per_set,
         "vmatch_v": {name: v.tolist() for name, v in vmatch.items()},
         "tuning": tuning,
+        "distinct_trajectories": unseen,
         "agents": rl_meta,
         "agents_trained_here": trained_here,
         "seconds": time.perf_counter() - start,

@@ -51,7 +51,7 @@ from flexjax.drive import Drive, rigid_drive, sample_motion
 from flexjax.loop import Sample, SensorNoise
 from flexjax.metrics import reference_from_uncontrolled, rollout_metrics, summarize
 from flexjax.objective import ObjectiveWeights
-from flexjax.params import ModalParams, PlantParams
+from flexjax.params import PlantParams
 from flexjax.plant import PlantState, patch_deflection, sensor_voltages
 from flexjax.randomize import DRAWN_LEAVES, PlantSpread, draw, draw_axes
 from flexjax.rollout import rollout_batch
@@ -122,12 +122,7 @@ class HarnessConfig:
         self.plant_params()  # validates dt, control_period, r_sim, saturation
 
     def plant_params(self) -> PlantParams:
-        return PlantParams(
-            modal=ModalParams(r_sim=self.r_sim, r_ctrl=min(3, self.r_sim)),
-            dt=self.dt,
-            control_period=self.control_period,
-            v_saturation=self.saturation,
-        )
+        return PlantParams.timed(self.r_sim, self.dt, self.control_period, self.saturation)
 
     def controlled_modes(self, constants: ModelConstants) -> int:
         if self.r_ctrl is not None:

@@ -708,16 +708,8 @@ def _bench_problem(horizon_s: float, batch: int, seed: int = 0):
     return robust, gains
 
 
-def _best_time(fn, *args, repeats: int = 3) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
 def _grad_over_forward(horizon_s: float, batch: int, checkpoint_every, repeats: int) -> dict:
+    from flexjax.bench import best_time, compiled_memory_mb
     from flexjax.tuning import EMCTuning, make_loss
 
     robust, gains = _bench_problem(horizon_s, batch)
@@ -729,18 +721,9 @@ def _grad_over_forward(horizon_s: float, batch: int, checkpoint_every, repeats: 
     compiled = both.lower(params, robust).compile()
     forward(params, robust).block_until_ready()
     jax.block_until_ready(compiled(params, robust))
-    t_forward = _best_time(forward, params, robust, repeats=repeats)
-    t_both = _best_time(compiled, params, robust, repeats=repeats)
-    memory = compiled.memory_analysis()
-    mb = None
-    if memory is not None:
-        total = (
-            memory.argument_size_in_bytes
-            + memory.output_size_in_bytes
-            + memory.temp_size_in_bytes
-            - memory.alias_size_in_bytes
-        )
-        mb = total / 2**20
+    t_forward = best_time(forward, params, robust, repeats=repeats)
+    t_both = best_time(compiled, params, robust, repeats=repeats)
+    mb = compiled_memory_mb(compiled)
     return {"ratio": t_both / t_forward, "forward_s": t_forward, "both_s": t_both, "mem_mb": mb}
 
 

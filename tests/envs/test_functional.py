@@ -143,7 +143,7 @@ def test_the_vector_program_is_the_functional_step_env_by_env(randomize):
     n = 5
     prog = compiled(params, n)
     lay = prog.layout
-    pool = prog.flatten_pool(params.pool)
+    pool = params.pool
     keys = jax.random.split(jax.random.PRNGKey(3), n)
     floats, ints, host = prog.reset(pool, keys, np.full(n, -1, np.int32))
     reset, step = jax.jit(F.reset), jax.jit(F.step)

@@ -85,3 +85,22 @@ def test_bad_arguments_exit_with_an_error(capsys, tmp_path):
     assert benchmark.main(["--noise", "-0.005", "--no-rl", "--no-tune", "--out", str(out)]) == 2
     assert "sensor_noise" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_test_member_in_training_is_refused():
+    """The benchmark's run-time check: a trajectory of the suite in an agent's pool (by
+    content, whatever object carries it) is refused, naming both sets."""
+    import dataclasses
+
+    import flexjax as fj
+    from train import harness as H
+    from train.benchmark import check_test_members_unseen
+
+    suite = H.make_suite(H.HarnessConfig(n_random_smooth=1, n_point_to_point=1, n_perturbed=0))
+    counts = check_test_members_unseen(suite, None, {})
+    assert counts["test"] == 3 and counts["training"] == 0
+    member = suite.set("random_smooth").trajectories[0]
+    copy = dataclasses.replace(member)  # the same motion, another object
+    leaked = {"ppo": {"config": {"env_kwargs": {"scenario": [fj.PaperCircle(radius=0.011), copy]}}}}
+    with pytest.raises(ValueError, match="set 'training' is trajectory 1 of set 'test'"):
+        check_test_members_unseen(suite, None, leaked)
