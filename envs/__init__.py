@@ -2,8 +2,8 @@
 
 `import envs` registers
 
-- `flexjax/FlexPPM-v0`: three flexible links, all nine PZT sensor/actuator pairs;
-- `flexjax/FlexPPMLink1-v0`: link 1 only (its three pairs), as the paper's experiment;
+- `flexjax/FlexPPM-v1`: three flexible links, all nine PZT sensor/actuator pairs;
+- `flexjax/FlexPPMLink1-v1`: link 1 only (its three pairs), as the paper's experiment;
 
 each with an `entry_point` (`envs.flex_ppm.FlexPPMEnv`), a `vector_entry_point`
 (`envs.vector.FlexPPMVectorEnv`) and `max_episode_steps` = the default episode (the
@@ -20,7 +20,7 @@ import gymnasium
 
 __all__ = ["ENV_IDS", "make", "episode_steps"]
 
-ENV_IDS = {"flexjax/FlexPPM-v0": (0, 1, 2), "flexjax/FlexPPMLink1-v0": (0,)}
+ENV_IDS = {"flexjax/FlexPPM-v1": (0, 1, 2), "flexjax/FlexPPMLink1-v1": (0,)}
 DEFAULT_EPISODE_STEPS = 1301  # paper circle (1.001 s of motion + 0.3 s rest) at 1 ms
 
 
@@ -37,7 +37,7 @@ def _register() -> None:
         )
 
 
-def episode_steps(env_id: str = "flexjax/FlexPPM-v0", **kwargs: Any) -> int:
+def episode_steps(env_id: str = "flexjax/FlexPPM-v1", **kwargs: Any) -> int:
     """Env steps of one episode of `env_id` configured by `kwargs`."""
     from envs.functional import EnvConfig
 
@@ -46,7 +46,7 @@ def episode_steps(env_id: str = "flexjax/FlexPPM-v0", **kwargs: Any) -> int:
     return EnvConfig(**spec_kwargs).episode_steps()
 
 
-def make(env_id: str = "flexjax/FlexPPM-v0", **kwargs: Any) -> gymnasium.Env:
+def make(env_id: str = "flexjax/FlexPPM-v1", **kwargs: Any) -> gymnasium.Env:
     """`gymnasium.make(env_id, **kwargs)` with `max_episode_steps` matching the episode."""
     own = {k: v for k, v in kwargs.items() if k not in _MAKE_ARGS}
     kwargs.setdefault("max_episode_steps", episode_steps(env_id, **own))

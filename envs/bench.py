@@ -3,7 +3,7 @@ rest; `python -m envs.bench [--quick]` alone).
 
 `bench_keys()` measures, in JAX's current dtype:
 
-- `env_step_us`: one `env.step` of `gymnasium.make("flexjax/FlexPPM-v0")` (all wrappers
+- `env_step_us`: one `env.step` of `gymnasium.make("flexjax/FlexPPM-v1")` (all wrappers
   that `make` adds), a fixed action, resets excluded from the timed steps;
 - `pendulum_step_us`: the same loop on `Pendulum-v1`;
 - `env_step_ratio_vs_pendulum`: their ratio;
@@ -86,7 +86,7 @@ def vector_steps_per_s(num_envs: int, window: int, rounds: int) -> float:
     import envs  # noqa: F401  (registers the ids)
 
     venv = gymnasium.make_vec(
-        "flexjax/FlexPPM-v0", num_envs=num_envs, vectorization_mode="vector_entry_point"
+        "flexjax/FlexPPM-v1", num_envs=num_envs, vectorization_mode="vector_entry_point"
     )
     try:
         return _vector_steps_per_s(venv, window, rounds)
@@ -116,7 +116,7 @@ def bench_keys(quick: bool = False) -> dict:
     import envs  # noqa: F401  (registers the ids)
 
     window, rounds = (100, 6) if quick else (300, 30)
-    env = gymnasium.make("flexjax/FlexPPM-v0")
+    env = gymnasium.make("flexjax/FlexPPM-v1")
     pendulum = gymnasium.make("Pendulum-v1")
     loops = [
         _Loop(env, np.full(env.action_space.shape, 0.1, np.float32)),

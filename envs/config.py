@@ -85,8 +85,8 @@ class EnvConfig:
     """The constructor arguments of the FlexPPM environments, validated at construction.
 
     - `links`: 0-based links whose three PZT pairs are observed and actuated (the others
-      are not simulated: links are decoupled under KED). (0, 1, 2) for FlexPPM-v0,
-      (0,) for FlexPPMLink1-v0.
+      are not simulated: links are decoupled under KED). (0, 1, 2) for FlexPPM-v1,
+      (0,) for FlexPPMLink1-v1.
     - `scenario`: which trajectories episodes follow: "paper-circle", "point-to-point",
       "random-smooth", a trajectory (`flexjax.PaperCircle`, `PointToPoint`,
       `RandomSmooth`) or a sequence of trajectories of one duration (the pool).

@@ -1,7 +1,7 @@
 """`FlexPPMEnv`: the Gymnasium environment of the 3-PRR manipulator with flexible links.
 
-Registered as `flexjax/FlexPPM-v0` (three links, all nine PZT pairs) and
-`flexjax/FlexPPMLink1-v0` (link 1 only, as the paper's experiment). It is
+Registered as `flexjax/FlexPPM-v1` (three links, all nine PZT pairs) and
+`flexjax/FlexPPMLink1-v1` (link 1 only, as the paper's experiment). It is
 `envs.functional`'s `reset` and `step` under `jax.jit` (`envs.compiled`), with the state
 kept on the device between steps.
 

@@ -10,7 +10,7 @@ next `reset()` (environment i gets s + i), as in SB3.
 
     from stable_baselines3 import PPO
     from envs.sb3 import FlexPPMSB3VecEnv
-    venv = FlexPPMSB3VecEnv(num_envs=16, env_id="flexjax/FlexPPM-v0")
+    venv = FlexPPMSB3VecEnv(num_envs=16, env_id="flexjax/FlexPPM-v1")
     PPO("MlpPolicy", venv).learn(100_000)
 """
 
@@ -33,7 +33,7 @@ class FlexPPMSB3VecEnv(VecEnv):
     """`num_envs` FlexPPM environments for SB3; keyword arguments as `FlexPPMEnv` (the
     registered kwargs of `env_id` first, then yours)."""
 
-    def __init__(self, num_envs: int = 8, env_id: str = "flexjax/FlexPPM-v0", **kwargs: Any):
+    def __init__(self, num_envs: int = 8, env_id: str = "flexjax/FlexPPM-v1", **kwargs: Any):
         import envs  # noqa: F401  (registers the ids)
 
         spec_kwargs = dict(gymnasium.spec(env_id).kwargs)

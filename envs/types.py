@@ -1,7 +1,7 @@
 """The pytrees of the FlexPPM environments: `EnvParams` (fixed over an env's life),
 `EnvState` (what changes during an episode), the scenario pool and the episode's plant.
 
-Shapes: L simulated links (3, or 1 for FlexPPMLink1-v0), r modes, m patches per link,
+Shapes: L simulated links (3, or 1 for FlexPPMLink1-v1), r modes, m patches per link,
 H sensor samples in the observation, P trajectories in the pool, N_c env steps per
 episode, k plant steps per env step, K quadrature nodes per plant step.
 """

@@ -38,7 +38,7 @@ FUNCTIONAL_ENVS = 1024
 
 def functional_env_keys(quick: bool = False) -> dict:
     """`envs.functional.step` vmapped over `FUNCTIONAL_ENVS` environments of the default
-    FlexPPM-v0 episode (the paper circle, 1301 steps of 10 plant steps) inside one jitted
+    FlexPPM-v1 episode (the paper circle, 1301 steps of 10 plant steps) inside one jitted
     `lax.scan`, as a JAX-native learner runs it, zero actions; and the plant alone on the
     same episodes: `flexjax.rollout_batch` of no control at the same batch, dtype and
     noise (none), recording the same period cost. `functional_env_vs_plant` is the ratio
@@ -99,7 +99,7 @@ def functional_env_keys(quick: bool = False) -> dict:
 
 def apg_keys(quick: bool = False) -> dict:
     """Analytic policy gradient through the environment: the mean return of `APG_BATCH`
-    episodes of the default FlexPPM-v0 episode (the paper circle, 1301 steps) under the
+    episodes of the default FlexPPM-v1 episode (the paper circle, 1301 steps) under the
     linear policy a = W obs + b (clipped to [−1, 1] by the env), differentiated with
     respect to (W, b) by `jax.value_and_grad` of one jitted `lax.scan` of the vmapped
     `envs.functional.step` (no rematerialisation: `apg_mem_mb` is its memory by XLA's

@@ -1,4 +1,4 @@
-"""Train Stable-Baselines3 agents (PPO, SAC, TD3) on `flexjax/FlexPPM-v0`.
+"""Train Stable-Baselines3 agents (PPO, SAC, TD3) on `flexjax/FlexPPM-v1`.
 
     python -m train.rl [--algo ppo|sac|td3] [--out DIR] [--quick] [--seed 0]
                        [--timesteps N] [--n-envs N] [--resume PATH] [--export DIR]
@@ -64,7 +64,7 @@ __all__ = [
     "train",
 ]
 
-ENV_ID = "flexjax/FlexPPM-v0"
+ENV_ID = "flexjax/FlexPPM-v1"
 ALGOS = ("ppo", "sac", "td3")
 TRAIN_POOL = ("train", 0)  # (scenario_split, scenario_seed) of the training pool
 VALIDATION_POOL = ("validation", 0)  # those of the EvalCallback's held-out pool
@@ -519,7 +519,7 @@ def train(
     progress: bool = False,
     randomize: bool = False,
 ) -> Path:
-    """Train `algo` on FlexPPM-v0 (profile `PROFILES[algo, quick]`) and write the run
+    """Train `algo` on FlexPPM-v1 (profile `PROFILES[algo, quick]`) and write the run
     directory `out` (default results/rl/<algo>); returns it.
 
     `timesteps` is the run's total (a resumed run trains the difference), `n_envs` the
@@ -762,7 +762,7 @@ def load_policy(run_dir: str | Path, which: str = "model") -> LoadedPolicy:
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of `python -m train.rl`."""
     parser = argparse.ArgumentParser(
-        prog="python -m train.rl", description="Train SB3 agents on flexjax/FlexPPM-v0."
+        prog="python -m train.rl", description="Train SB3 agents on flexjax/FlexPPM-v1."
     )
     parser.add_argument("--algo", default="ppo", choices=ALGOS)
     parser.add_argument("--out", default=None, help="run directory (results/rl/<algo>)")

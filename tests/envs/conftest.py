@@ -16,7 +16,7 @@ except ImportError:  # the `envs` extra is not installed: skip these tests
 else:
     import envs  # noqa: F401  (registers the ids)
 
-ENV_IDS = ("flexjax/FlexPPM-v0", "flexjax/FlexPPMLink1-v0")
+ENV_IDS = ("flexjax/FlexPPM-v1", "flexjax/FlexPPMLink1-v1")
 
 # A 30-step episode (20 ms move, 10 ms rest): fast enough to run through autoresets.
 SHORT = {
@@ -27,8 +27,8 @@ SHORT = {
 
 @pytest.fixture(scope="session")
 def env():
-    """The default FlexPPM-v0 (through gymnasium.make)."""
-    e = gymnasium.make("flexjax/FlexPPM-v0")
+    """The default FlexPPM-v1 (through gymnasium.make)."""
+    e = gymnasium.make("flexjax/FlexPPM-v1")
     yield e
     e.close()
 
@@ -37,6 +37,6 @@ def env():
 def short_env():
     import envs
 
-    e = envs.make("flexjax/FlexPPM-v0", **SHORT)
+    e = envs.make("flexjax/FlexPPM-v1", **SHORT)
     yield e
     e.close()

@@ -257,7 +257,7 @@ def test_gymnasium_env_is_the_functional_chain():
     and step n draws its noise from fold_in(state.key, n + 1). Randomised plant and
     sensor noise, so that every key matters."""
     env = envs.make(
-        "flexjax/FlexPPM-v0", **SHORT, sensor_noise=0.005, randomize={"frequency": 0.05}
+        "flexjax/FlexPPM-v1", **SHORT, sensor_noise=0.005, randomize={"frequency": 0.05}
     )
     base = env.unwrapped
     params = base.params

@@ -13,7 +13,7 @@ from flexjax.control import ModalGains
 
 @pytest.fixture(scope="module")
 def link1():
-    env = envs.make("flexjax/FlexPPMLink1-v0")
+    env = envs.make("flexjax/FlexPPMLink1-v1")
     yield env
     env.close()
 

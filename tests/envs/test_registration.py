@@ -19,7 +19,7 @@ def test_registered_with_entry_points_and_episode_length(env_id):
     env = gymnasium.make(env_id)
     # The registered limit is the default episode: the paper circle at 1 ms.
     assert spec.max_episode_steps == env.unwrapped.episode_steps == 1301
-    n_links = 3 if env_id.endswith("FlexPPM-v0") else 1
+    n_links = 3 if env_id.endswith("FlexPPM-v1") else 1
     assert env.action_space.shape == (3 * n_links,)
     assert env.observation_space.shape == (3 * 3 * n_links + 5,)
     assert env.action_space.dtype == env.observation_space.dtype == np.float32
@@ -31,7 +31,7 @@ def test_registered_with_entry_points_and_episode_length(env_id):
 
 def test_make_vec_uses_the_native_vector_env():
     venv = gymnasium.make_vec(
-        "flexjax/FlexPPMLink1-v0", num_envs=3, vectorization_mode="vector_entry_point"
+        "flexjax/FlexPPMLink1-v1", num_envs=3, vectorization_mode="vector_entry_point"
     )
     from envs.vector import FlexPPMVectorEnv
 
@@ -43,9 +43,9 @@ def test_make_vec_uses_the_native_vector_env():
 
 
 def test_make_helper_sets_max_episode_steps():
-    env = envs.make("flexjax/FlexPPM-v0", **SHORT)
+    env = envs.make("flexjax/FlexPPM-v1", **SHORT)
     assert env.spec.max_episode_steps == env.unwrapped.episode_steps == 30
-    assert envs.episode_steps("flexjax/FlexPPM-v0", control_period=1e-4) == 13010
+    assert envs.episode_steps("flexjax/FlexPPM-v1", control_period=1e-4) == 13010
     env.close()
 
 
@@ -71,7 +71,7 @@ def test_make_helper_sets_max_episode_steps():
 )
 def test_bad_constructor_arguments_raise_at_make(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        gymnasium.make("flexjax/FlexPPM-v0", **kwargs)
+        gymnasium.make("flexjax/FlexPPM-v1", **kwargs)
 
 
 def test_bad_render_mode_raises():
@@ -83,7 +83,7 @@ def test_bad_render_mode_raises():
 
 def test_unknown_keyword_raises_at_make():
     with pytest.raises(TypeError):
-        gymnasium.make("flexjax/FlexPPM-v0", bogus=1)
+        gymnasium.make("flexjax/FlexPPM-v1", bogus=1)
 
 
 def test_unreachable_trajectory_raises_at_make():
@@ -91,7 +91,7 @@ def test_unreachable_trajectory_raises_at_make():
 
     far = {"start": [0.0, 0.0, 0.5236], "end": [0.3, 0.0, 0.5236]}
     with pytest.raises(UnreachableError):
-        gymnasium.make("flexjax/FlexPPM-v0", scenario="point-to-point", scenario_options=far)
+        gymnasium.make("flexjax/FlexPPM-v1", scenario="point-to-point", scenario_options=far)
 
 
 def test_observation_layout_covers_the_vector():

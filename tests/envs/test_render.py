@@ -9,7 +9,7 @@ from tests.envs.conftest import SHORT
 
 
 def test_rgb_array_frames_show_the_deflection():
-    env = envs.make("flexjax/FlexPPM-v0", render_mode="rgb_array", **SHORT)
+    env = envs.make("flexjax/FlexPPM-v1", render_mode="rgb_array", **SHORT)
     env.reset(seed=0)
     rest = env.render()
     assert rest.dtype == np.uint8 and rest.ndim == 3 and rest.shape[2] == 3

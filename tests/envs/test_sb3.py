@@ -15,7 +15,7 @@ from tests.envs.conftest import SHORT  # noqa: E402
 
 
 def test_ppo_runs_a_few_hundred_steps():
-    venv = FlexPPMSB3VecEnv(num_envs=2, env_id="flexjax/FlexPPMLink1-v0", **SHORT)
+    venv = FlexPPMSB3VecEnv(num_envs=2, env_id="flexjax/FlexPPMLink1-v1", **SHORT)
     venv.seed(0)
     model = PPO("MlpPolicy", venv, n_steps=128, batch_size=64, n_epochs=2, seed=0, device="cpu")
     model.learn(total_timesteps=512)
@@ -24,7 +24,7 @@ def test_ppo_runs_a_few_hundred_steps():
 
 
 def test_terminal_observation_and_time_limit_flags():
-    venv = FlexPPMSB3VecEnv(num_envs=2, env_id="flexjax/FlexPPMLink1-v0", **SHORT)
+    venv = FlexPPMSB3VecEnv(num_envs=2, env_id="flexjax/FlexPPMLink1-v1", **SHORT)
     venv.seed(3)
     obs = venv.reset()
     assert obs.shape == (2, 14) and obs.dtype == np.float32
@@ -43,7 +43,7 @@ def test_terminal_observation_and_time_limit_flags():
 
 def test_reset_options_reach_the_vector_env():
     venv = FlexPPMSB3VecEnv(
-        num_envs=2, env_id="flexjax/FlexPPM-v0", scenario="random-smooth", scenario_pool=3
+        num_envs=2, env_id="flexjax/FlexPPM-v1", scenario="random-smooth", scenario_pool=3
     )
     venv.set_options([{"scenario": 2}, {"scenario": 1}])
     venv.reset()

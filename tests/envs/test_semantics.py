@@ -19,7 +19,7 @@ from tests.envs.conftest import SHORT
 
 
 def test_seeded_reset_is_deterministic_and_seeds_differ():
-    env = envs.make("flexjax/FlexPPM-v0", **SHORT, sensor_noise=0.01, randomize={"frequency": 0.05})
+    env = envs.make("flexjax/FlexPPM-v1", **SHORT, sensor_noise=0.01, randomize={"frequency": 0.05})
     a = env.action_space.sample() * 0 + 0.3
     first, _ = env.reset(seed=7)
     step_first = env.step(a)[0]
@@ -42,14 +42,14 @@ def test_random_smooth_pool_is_seeded():
         scenario_pool=4,
         scenario_options={"motion_time": 0.05, "t_window": 0.01, "rest": 0.01},
     )
-    env = envs.make("flexjax/FlexPPMLink1-v0", **kwargs)
+    env = envs.make("flexjax/FlexPPMLink1-v1", **kwargs)
     scenarios = {env.reset(seed=s)[1]["scenario"] for s in range(12)}
     assert len(scenarios) > 1  # resets pick different pool members
     mix = TrajectoryMix.only("random_smooth", rest_s=0.01, smooth_window_s=0.01)
     base = env.unwrapped
     plant = base.plant_params
     for split, seed in (("train", 0), ("train", 1), ("validation", 0)):
-        e = envs.make("flexjax/FlexPPMLink1-v0", **kwargs, scenario_seed=seed, scenario_split=split)
+        e = envs.make("flexjax/FlexPPMLink1-v1", **kwargs, scenario_seed=seed, scenario_split=split)
         want = sample_trajectories(split, seed, 4, 0.05 + 0.01, mix)
         for got, w in zip(e.unwrapped.trajectories, want, strict=True):
             for name in ("amplitude", "frequency_hz", "phase", "home"):
@@ -122,7 +122,7 @@ def test_episode_truncates_at_the_scenario_end(short_env):
         short_env.unwrapped.step(np.zeros(9, np.float32))
 
 
-@pytest.mark.parametrize("env_id", ["flexjax/FlexPPM-v0", "flexjax/FlexPPMLink1-v0"])
+@pytest.mark.parametrize("env_id", ["flexjax/FlexPPM-v1", "flexjax/FlexPPMLink1-v1"])
 def test_observations_stay_finite_under_random_actions(env_id):
     env = gymnasium.make(env_id)
     env.action_space.seed(0)

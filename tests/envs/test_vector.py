@@ -22,7 +22,7 @@ def _singles(n_steps, actions, seed, kwargs=KWARGS, same_step=False):
     final obs or None)."""
     out = []
     for i in range(N):
-        env = envs.make("flexjax/FlexPPMLink1-v0", **kwargs)
+        env = envs.make("flexjax/FlexPPMLink1-v1", **kwargs)
         obs, _ = env.reset(seed=seed + i)
         rows, pending = [(obs, 0.0, False, False, None)], False
         for n in range(n_steps):
@@ -73,7 +73,7 @@ def test_vector_env_equals_single_envs_through_autoresets(mode):
     n_steps = 70  # two autoresets of the 30-step episode
     actions = rng.uniform(-1, 1, (n_steps, N, 3)).astype(np.float32)
     venv = gymnasium.make_vec(
-        "flexjax/FlexPPMLink1-v0", num_envs=N, vectorization_mode="vector_entry_point",
+        "flexjax/FlexPPMLink1-v1", num_envs=N, vectorization_mode="vector_entry_point",
         autoreset_mode=mode, **KWARGS,
     )  # fmt: skip
     assert venv.metadata["autoreset_mode"] == mode
