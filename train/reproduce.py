@@ -41,7 +41,7 @@ import jax
 import numpy as np
 
 import flexjax as fj
-from flexjax.control import no_control
+from flexjax.control import modal_coordinates, no_control
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.poles import modal_state_matrix, mode_damping
 from flexjax.metrics import (
@@ -165,7 +165,7 @@ def run_case(name: str, n_rev: int = 5, t_ramp: float = 1e-3) -> CaseResult:
         arrays = {
             k: np.asarray(getattr(rec, k)) for k in ("q", "q_dot", "v_sensor", "v_act", "w_patch")
         }
-        arrays["q_hat"] = np.einsum("lkm,nlm->nlk", w_s, arrays["v_sensor"])
+        arrays["q_hat"] = np.asarray(modal_coordinates(w_s, arrays["v_sensor"]))
         return arrays
 
     unc = record(_rollout(constants, drive, no_control))
