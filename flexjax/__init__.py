@@ -4,6 +4,7 @@ The library never changes JAX's global configuration: enable float64 yourself wi
 `jax.config.update("jax_enable_x64", True)` for reference-quality runs.
 """
 
+from flexjax.bound import Front, MemberQP, SetFloor, bound_front, bound_set, set_efforts, set_floor
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.drive import Drive, SampledMotion, rigid_drive, sample_motion
 from flexjax.kinematics import UnreachableError
@@ -20,10 +21,12 @@ __version__ = "0.2.0"
 __all__ = [
     "Controller",
     "Drive",
+    "Front",
     "Geometry",
     "LinkParams",
     "LoopState",
     "Measurement",
+    "MemberQP",
     "ModalParams",
     "ModelConstants",
     "ObjectiveWeights",
@@ -38,7 +41,10 @@ __all__ = [
     "Sample",
     "SampledMotion",
     "SensorNoise",
+    "SetFloor",
     "UnreachableError",
+    "bound_front",
+    "bound_set",
     "control_step",
     "model_constants",
     "preset",
@@ -46,4 +52,6 @@ __all__ = [
     "rollout",
     "rollout_batch",
     "sample_motion",
+    "set_efforts",
+    "set_floor",
 ]
