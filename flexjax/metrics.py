@@ -5,24 +5,67 @@ that MODEL.md leaves open, chosen here:
 
 - Phases: motion is t < `motion_end_s` (the stop, e.g. `trajectory.motion_time`),
   residual is t ≥ `motion_end_s`, on the trace's uniform control grid.
-- Deflection is w(3L/4) per link, `probe_deflection`. RMS values are over the samples of
-  the phase; `peak_residual_mm` is max |w| over the residual samples.
+- Where deflection is read: w = Σ_j Y_j(x) q_j at the point whose mode shapes Y_j(x)
+  (3, r) the caller passes as `shapes` (`probe_deflection`). For MODEL.md §7 that is the
+  tip x = L (`ModelConstants.tip_shapes`: the harness, the benchmark); the paper's
+  figures read 3L/4 (`ModelConstants.probe_shapes`: `train.reproduce` only). The
+  reference (uncontrolled residual peak) must read the same point as the run.
+  (`probe_shapes=` is the old name of the `shapes=` keyword, still accepted.)
+- RMS values are over the samples of the phase; `peak_residual_mm` is max |w| over the
+  residual samples.
 - `settling_s` is measured from the stop: t_last − `motion_end_s`, where t_last is the
   last residual sample with |w| > 5 % of the uncontrolled residual peak of the same link;
   0.0 if no residual sample exceeds, `inf` if the last sample of the run exceeds.
+- Losses (`PeriodCosts`, `loss_metrics`): the kernel's cost of each control period n,
+  [t_n, t_{n+1}), summed on the plant grid by `flexjax.loop.control_step`. `loss_vib`
+  is the sum of the vibration costs (the kernel run with `weights.vibration_only()`);
+  `loss_motion` / `loss_residual` split it by period: a period counts as residual when
+  it starts at or after the stop (by default t_n ≥ `motion_end_s`; the harness passes
+  the kernel's own phase, since_stop ≥ 0 at the period's first plant step). When the
+  stop falls on a control sample, as on every benchmark member (1 ms periods; stops at
+  0.2 s and 1.001 s), the split is exact. Otherwise the period that straddles the stop
+  counts as motion, so `loss_motion` holds up to one period of residual cost (the
+  kernel's phase weights themselves are per plant step and unaffected). `loss` is
+  `loss_vib` plus the voltage terms (`flexjax.objective.voltage_rate` × T_c per period),
+  i.e. the full objective.
+- `score` = loss_vib / loss_vib of no control on the same member, plant and noise draw
+  (`Reference.loss_vib`): 0 perfect, 1 no control (exactly 1.0 for the uncontrolled run
+  itself, whose sums are the same sums).
+- `qs_share` (`quasi_static_share`, a property of the member, reported on its
+  uncontrolled run): sqrt(Σ w_qs²) / sqrt(Σ w²) over the motion samples and the three
+  links (per link on `.linkN`), w_qs = Σ_j Y_j q_qs,j with q_qs = f / ω²
+  (`flexjax.drive.quasi_static`).
 - Spectra: periodic Hann window on the mean-removed signal, amplitude-corrected so that
   a tone of amplitude A on a whole number of periods peaks at exactly A
   (`amplitude_spectrum`). A reduction is 100 (1 − A_controlled / A_uncontrolled), A the
   peak within ±10 % of f_j of q̂_ij over the whole run; None without q̂ (or without
   mode j in q̂ or in the reference).
-- `v_act` row n is held from t_n to t_{n+1} (the last row repeats and holds for no
-  time): ∫V² dt = Σ_{n<N−1} V_n² (t_{n+1} − t_n) exactly, and `v_rms` is the square
-  root of its time mean. `vib_energy` integrates with the trapezoid rule.
-- Aggregation: rms_* mean over links; peak_residual and settling max over links;
-  reductions mean over the controlled links; v_peak, v_rms over all 9 patches;
-  control_energy, vib_energy summed. Per-link values carry `.link1` … `.link3`.
-- A diverged run (`find_divergence`) has every metric None, `diverged` True and
-  `diverged_at_s` its time. No metric is ever NaN: inputs that would give one raise.
+- `v_act` row n is held from t_n to t_{n+1} (in a trace the last row repeats and holds
+  for no time): ∫V² dt = Σ_{n<N−1} V_n² (t_{n+1} − t_n) exactly, and `v_rms` is the
+  square root of its time mean. Records of whole control periods (the harness's,
+  `hold_last=True`) hold the last row for a period too: v_rms = sqrt(Σ_n V_n² / N) per
+  patch, over all N periods, the budget of `flexjax.bound`. `vib_energy` integrates with the trapezoid rule.
+- Aggregation per run: rms_* mean over links; peak_residual and settling max over
+  links; reductions mean over the controlled links; v_peak, v_rms over all 9 patches;
+  control_energy, vib_energy summed. Per-link values carry `.link1` … `.link3` (not the
+  losses and the score: the kernel's cost is one number per period).
+- Over members (`summarize`): mean and population std of every key over the runs that
+  did not diverge; for `score` also a 95 % percentile-bootstrap interval of the mean
+  (`bootstrap_interval`, seeded); `v_rms.pooled`, the set's budget (`pooled_v_rms`);
+  `settling_s.median` and `settling_s.settled` (the fraction of runs that settle).
+- `bound_fraction` (1 − score) / (1 − score_bound) needs the bound at the run's budget
+  (`flexjax.bound`); `bound_fraction` here is the formula, with 0 for zero voltage.
+- Divergence (`divergence`): a run is diverged (every metric None, `diverged` True,
+  `diverged_at_s` its time) when a state is non-finite or a patch-centre deflection
+  exceeds 5 mm (`find_divergence`: the first such sample), or, given `v_saturation`,
+  when it is a saturated limit cycle (`find_limit_cycle`): some patch holds
+  |V_a| ≥ V_sat (1 − 1e−12) on more than 10 % of the residual samples (any one patch
+  suffices: a single actuator pinned at the rail is the symptom; the time is that of the
+  sample at which its count first exceeds 10 % of the residual samples). The earlier of
+  the two is reported, with `diverged_reason` (one of `DIVERGENCE_REASONS`) when
+  `v_saturation` is given. V_sat is the amplifier limit: a candidate clipped to a lower
+  comparison limit is not a limit cycle when it sits there. No metric is ever NaN:
+  inputs that would give one raise.
 """
 
 from __future__ import annotations
@@ -35,18 +78,34 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "BOOTSTRAP_RESAMPLES",
+    "CONFIDENCE",
     "DIVERGENCE_DEFLECTION_M",
+    "DIVERGENCE_REASONS",
+    "LIMIT_CYCLE_FRACTION",
+    "LOSS_KEYS",
     "METRIC_KEYS",
+    "NO_CONTROL_KEYS",
+    "SATURATION_TOLERANCE",
     "SETTLING_FRACTION",
     "SPECTRAL_BAND",
+    "TABLE_KEYS",
+    "PeriodCosts",
     "Reference",
     "amplitude_spectrum",
     "batch_metrics",
+    "bootstrap_interval",
+    "bound_fraction",
+    "divergence",
     "find_divergence",
+    "find_limit_cycle",
     "link_key",
+    "loss_metrics",
     "metric_keys",
     "peak_amplitude",
+    "pooled_v_rms",
     "probe_deflection",
+    "quasi_static_share",
     "reference_from_trace",
     "reference_from_uncontrolled",
     "rollout_metrics",
@@ -57,13 +116,25 @@ __all__ = [
 # 5 mm at a patch centre: ~35× the largest uncontrolled patch deflection of the paper
 # circle (0.14 mm), far outside the linear small-deflection model (MODEL.md §7).
 DIVERGENCE_DEFLECTION_M = 5e-3
+# A saturated limit cycle: some patch at |V_a| ≥ V_sat (1 − tolerance) on more than this
+# fraction of the residual samples (MODEL.md §7).
+LIMIT_CYCLE_FRACTION = 0.10
+SATURATION_TOLERANCE = 1e-12
+DIVERGENCE_REASONS = (
+    "non-finite state",
+    "deflection above 5 mm at a patch centre",
+    "saturated limit cycle",
+)
 SETTLING_FRACTION = 0.05  # of the uncontrolled residual peak (MODEL.md §7)
 SPECTRAL_BAND = 0.10  # relative half-width of the band searched around f_j
+CONFIDENCE = 0.95  # of the bootstrap interval of a set's mean score
+BOOTSTRAP_RESAMPLES = 10_000
 
 N_LINKS = 3
 N_REDUCED_MODES = 2  # reduction_mode1_pct, reduction_mode2_pct
 
-METRIC_KEYS = (
+LOSS_KEYS = ("loss", "loss_vib", "loss_motion", "loss_residual")
+_PER_LINK_KEYS = (
     "rms_motion_mm",
     "rms_residual_mm",
     "peak_residual_mm",
@@ -75,21 +146,90 @@ METRIC_KEYS = (
     "control_energy",
     "vib_energy",
 )  # each is also reported per link as KEY.link1 … KEY.link3 (reductions: controlled links)
+# The headline keys after "loss": a table's columns are TABLE_KEYS = ("loss", *METRIC_KEYS)
+# (as train.benchmark and train.tune build them). The new keys come last, so that tables
+# and plots that show the first few keep their columns.
+METRIC_KEYS = (*_PER_LINK_KEYS, "loss_vib", "loss_motion", "loss_residual", "score")
+TABLE_KEYS = ("loss", *METRIC_KEYS)
+# Keys of a member's uncontrolled run only (train.harness adds them to "none"'s runs).
+NO_CONTROL_KEYS = ("qs_share",)
 _REDUCTION_KEYS = ("reduction_mode1_pct", "reduction_mode2_pct")
+_STATUS_KEYS = ("diverged", "diverged_at_s", "diverged_reason")
 
 
 def find_divergence(t: np.ndarray, w_patch: np.ndarray, *states: np.ndarray) -> float | None:
     """Time of the first sample whose state is non-finite or whose patch deflection
     exceeds `DIVERGENCE_DEFLECTION_M`, or None. Arrays have the sample axis first."""
+    found = _blow_up(t, w_patch, states)
+    return None if found is None else found[0]
+
+
+def _blow_up(t: np.ndarray, w_patch: np.ndarray, states) -> tuple[float, str] | None:
     w = np.asarray(w_patch)
     n = w.shape[0]
-    bad = ~np.isfinite(w.reshape(n, -1)).all(axis=1) | (
-        np.abs(np.nan_to_num(w, nan=np.inf)).reshape(n, -1).max(axis=1) > DIVERGENCE_DEFLECTION_M
-    )
+    finite = np.isfinite(w.reshape(n, -1)).all(axis=1)
     for s in states:
-        bad |= ~np.isfinite(np.asarray(s).reshape(n, -1)).all(axis=1)
-    hits = np.flatnonzero(bad)
-    return float(np.asarray(t)[hits[0]]) if hits.size else None
+        finite &= np.isfinite(np.asarray(s).reshape(n, -1)).all(axis=1)
+    large = np.abs(np.nan_to_num(w, nan=0.0)).reshape(n, -1).max(axis=1) > DIVERGENCE_DEFLECTION_M
+    hits = np.flatnonzero(~finite | large)
+    if not hits.size:
+        return None
+    first = hits[0]
+    reason = DIVERGENCE_REASONS[0] if not finite[first] else DIVERGENCE_REASONS[1]
+    return float(np.asarray(t)[first]), reason
+
+
+def find_limit_cycle(
+    t: np.ndarray, v_act: np.ndarray, v_saturation: float, motion_end_s: float
+) -> float | None:
+    """Time at which the run becomes a saturated limit cycle, or None: the residual
+    sample (t ≥ `motion_end_s`) at which the count of residual samples with |V_a| ≥
+    V_sat (1 − `SATURATION_TOLERANCE`) on one patch first exceeds `LIMIT_CYCLE_FRACTION`
+    of the residual samples (the earliest over the patches). `v_act` (N, 3, m) or any
+    (N, ...) array, `v_saturation` the amplifier limit (V)."""
+    t = np.asarray(t, dtype=float)
+    v = np.asarray(v_act, dtype=float)
+    if not (np.isfinite(v_saturation) and v_saturation > 0):
+        raise ValueError(f"v_saturation must be finite and > 0, got {v_saturation!r}")
+    residual = t >= motion_end_s
+    n_residual = int(residual.sum())
+    if not n_residual:
+        return None
+    with np.errstate(invalid="ignore"):
+        pinned = np.abs(v[residual].reshape(n_residual, -1)) >= v_saturation * (
+            1 - SATURATION_TOLERANCE
+        )
+    count = np.cumsum(pinned, axis=0)  # (n_residual, patches)
+    over = count > LIMIT_CYCLE_FRACTION * n_residual
+    if not over.any():
+        return None
+    first = int(np.flatnonzero(over.any(axis=1))[0])
+    return float(t[residual][first])
+
+
+def divergence(
+    t: np.ndarray,
+    w_patch: np.ndarray,
+    *states: np.ndarray,
+    v_act: np.ndarray | None = None,
+    v_saturation: float | None = None,
+    motion_end_s: float | None = None,
+) -> tuple[float, str] | None:
+    """(time, reason) of a diverged run, or None (module docstring): the first
+    non-finite or over-5-mm sample (`find_divergence`), and, with `v_act`,
+    `v_saturation` and `motion_end_s`, a saturated limit cycle (`find_limit_cycle`); the
+    earlier of the two (the first on a tie). `states` (and `v_act`) are checked for
+    non-finite values."""
+    if v_act is not None:
+        states = (*states, v_act)
+    found = _blow_up(t, w_patch, states)
+    if v_saturation is not None:
+        if v_act is None or motion_end_s is None:
+            raise ValueError("the limit-cycle check needs v_act and motion_end_s")
+        at = find_limit_cycle(t, v_act, v_saturation, motion_end_s)
+        if at is not None and (found is None or at < found[0]):
+            found = (at, DIVERGENCE_REASONS[2])
+    return found
 
 
 def link_key(key: str, link: int) -> str:
@@ -98,19 +238,146 @@ def link_key(key: str, link: int) -> str:
 
 
 def metric_keys(controlled_links: Iterable[int] = (0, 1, 2)) -> tuple[str, ...]:
-    """All metric keys of `rollout_metrics`: headline keys, then per-link keys."""
+    """All metric keys of `rollout_metrics`: "loss", the headline keys (`METRIC_KEYS`),
+    then the per-link keys."""
     controlled = _check_links(controlled_links)
-    keys = list(METRIC_KEYS)
-    for key in METRIC_KEYS:
+    keys = ["loss", *METRIC_KEYS]
+    for key in _PER_LINK_KEYS:
         links = controlled if key in _REDUCTION_KEYS else range(N_LINKS)
         keys += [link_key(key, i) for i in links]
     return tuple(keys)
 
 
-def probe_deflection(q: np.ndarray, probe_shapes: np.ndarray) -> np.ndarray:
-    """Deflection w(3L/4) (m) per link: Σ_j Y_j(3L/4) q_j, (..., 3, r) → (..., 3).
-    `probe_shapes` (3, r) broadcasts against `q`."""
-    return np.sum(np.asarray(q) * np.asarray(probe_shapes), axis=-1)
+def probe_deflection(q: np.ndarray, shapes: np.ndarray) -> np.ndarray:
+    """Deflection (m) per link at the point whose mode shapes Y_j(x) are `shapes` (3, r):
+    Σ_j Y_j(x) q_j, (..., 3, r) → (..., 3). `shapes` broadcasts against `q`: pass
+    `ModelConstants.tip_shapes` for w(L), `probe_shapes` for w(3L/4)."""
+    return np.sum(np.asarray(q) * np.asarray(shapes), axis=-1)
+
+
+@dataclass(frozen=True)
+class PeriodCosts:
+    """The kernel's cost of each control period n, [t_n, t_{n+1}): what the losses are
+    sums of (module docstring).
+
+    `vibration` (N,): Σ over the period's plant steps of the vibration term · dt, i.e.
+    `flexjax.loop.Sample.cost` of a kernel run with `weights.vibration_only()`.
+    `voltage` (N,) or None: the period's voltage terms, `flexjax.objective.voltage_rate`
+    of its held voltages × T_c (None: `loss` is not available). `residual` (N,) bool or
+    None: whether each period counts after the stop (None: t_n ≥ `motion_end_s`).
+    """
+
+    vibration: np.ndarray
+    voltage: np.ndarray | None = None
+    residual: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        vib = np.asarray(self.vibration, dtype=float)
+        if vib.ndim != 1:
+            raise ValueError(f"vibration costs must have shape (N,), got {vib.shape}")
+        object.__setattr__(self, "vibration", vib)
+        if self.voltage is not None:
+            volt = np.asarray(self.voltage, dtype=float)
+            if volt.shape != vib.shape:
+                raise ValueError(f"voltage costs {volt.shape} must match vibration's {vib.shape}")
+            object.__setattr__(self, "voltage", volt)
+        if self.residual is not None:
+            res = np.asarray(self.residual)
+            if res.shape != vib.shape or res.dtype != bool:
+                raise ValueError(f"residual must be a bool array of shape {vib.shape}")
+            object.__setattr__(self, "residual", res)
+
+
+def loss_metrics(costs: PeriodCosts, t: np.ndarray, motion_end_s: float) -> dict[str, float | None]:
+    """The losses "loss", "loss_vib", "loss_motion", "loss_residual" of the period costs
+    `costs` on the control grid `t` (N,) (module docstring); "loss" is None without
+    voltage costs."""
+    t = np.asarray(t, dtype=float)
+    vib = costs.vibration
+    if vib.shape != t.shape:
+        raise ValueError(f"{vib.shape[0]} period costs for {t.shape[0]} samples")
+    residual = t >= motion_end_s if costs.residual is None else costs.residual
+    loss_vib = float(np.sum(vib))
+    loss = None if costs.voltage is None else loss_vib + float(np.sum(costs.voltage))
+    return {
+        "loss": loss,
+        "loss_vib": loss_vib,
+        "loss_motion": float(np.sum(vib[~residual])),
+        "loss_residual": float(np.sum(vib[residual])),
+    }
+
+
+def quasi_static_share(
+    t: np.ndarray, q: np.ndarray, q_qs: np.ndarray, shapes: np.ndarray, motion_end_s: float
+) -> dict[str, float]:
+    """`qs_share` of an uncontrolled run (MODEL.md §7): RMS of the quasi-static deflection
+    over RMS of the deflection during the motion (t < `motion_end_s`), both read with
+    `shapes` (3, r) (the tip, for MODEL.md §7). q (N, 3, r) the run's modal coordinates,
+    q_qs (N, 3, r) = f / ω² at the same samples (`flexjax.drive.quasi_static`).
+
+    Returns {"qs_share": over the three links together (the ratio of the RMS over links
+    and samples, so each link weighs by its deflection), "qs_share.link1" … ".link3"}.
+    """
+    t = np.asarray(t, dtype=float)
+    w = probe_deflection(np.asarray(q, dtype=float), shapes)
+    w_qs = probe_deflection(np.asarray(q_qs, dtype=float), shapes)
+    if w.shape != w_qs.shape or w.shape != (t.size, N_LINKS):
+        raise ValueError(f"q {np.shape(q)} and q_qs {np.shape(q_qs)} must be (N={t.size}, 3, r)")
+    motion = t < motion_end_s
+    dynamic = np.sum(w[motion] ** 2, axis=0)
+    static = np.sum(w_qs[motion] ** 2, axis=0)
+    if not (motion.any() and np.isfinite(dynamic).all() and (dynamic > 0).all()):
+        raise ValueError("qs_share needs motion samples with a finite, non-zero deflection")
+    out = {"qs_share": float(np.sqrt(static.sum() / dynamic.sum()))}
+    for i in range(N_LINKS):
+        out[link_key("qs_share", i)] = float(np.sqrt(static[i] / dynamic[i]))
+    return out
+
+
+def bound_fraction(score: float, score_bound: float, v_rms: float | None = None) -> float:
+    """(1 − score) / (1 − score_bound): the share of the bound's reduction that a run (or
+    a set) achieves, with `score_bound` the bound's score at the same budget (a run's own
+    v_rms; a set's pooled v_rms with its mean score, `pooled_v_rms`). A zero-voltage run
+    (`v_rms` == 0, where the bound's score is 1 too) has 0 by convention.
+
+    Raises ValueError when `score_bound` ≥ 1 at a non-zero budget (no headroom: the
+    fraction is undefined)."""
+    if v_rms is not None and float(v_rms) == 0.0:
+        return 0.0
+    headroom = 1.0 - float(score_bound)
+    if not headroom > 0:
+        raise ValueError(f"score_bound={score_bound!r} leaves no headroom at v_rms={v_rms!r} V")
+    return (1.0 - float(score)) / headroom
+
+
+def pooled_v_rms(v_rms: Sequence[float] | np.ndarray) -> float:
+    """The budget of a set (MODEL.md §7): the root of the mean of its members' squared
+    v_rms (V)."""
+    v = np.asarray(v_rms, dtype=float)
+    if v.ndim != 1 or not v.size or not (np.isfinite(v).all() and (v >= 0).all()):
+        raise ValueError(f"v_rms must be one or more finite values ≥ 0, got {v}")
+    return float(np.sqrt(np.mean(v**2)))
+
+
+def bootstrap_interval(
+    values: Sequence[float] | np.ndarray,
+    level: float = CONFIDENCE,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of `values` (the members of a set):
+    `n_resamples` resamples of the members with replacement, drawn by
+    `numpy.random.default_rng(seed)` (the same seed gives the same interval), and the
+    (1 ∓ level)/2 quantiles of their means. One member gives [x, x]."""
+    x = np.asarray(values, dtype=float)
+    if x.ndim != 1 or not x.size or not np.isfinite(x).all():
+        raise ValueError(f"values must be one or more finite numbers, got {x}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level!r}")
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(int(n_resamples), x.size))].mean(axis=1)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(low), float(high)
 
 
 def amplitude_spectrum(
@@ -172,9 +439,10 @@ def peak_amplitude(
 class Reference:
     """What the relative metrics need from the uncontrolled run of the same scenario."""
 
-    residual_peak_m: np.ndarray  # (3,) max |w(3L/4)| after the stop, m
+    residual_peak_m: np.ndarray  # (3,) max |w| after the stop at the point read, m
     frequencies_hz: np.ndarray  # (3, 2) f_1, f_2 of each link, Hz
     mode_peaks: np.ndarray | None = None  # (3, k ≤ 2) spectral peaks of q̂_i1, q̂_i2; None without q̂
+    loss_vib: float | None = None  # no control's loss_vib, the score's denominator; None: no score
 
     def __post_init__(self) -> None:
         peak = np.asarray(self.residual_peak_m, dtype=float)
@@ -189,6 +457,11 @@ class Reference:
             if not (np.isfinite(a).all() and (a > 0).all()):
                 raise ValueError(f"mode_peaks must be finite and positive, got {a}")
             object.__setattr__(self, "mode_peaks", a)
+        if self.loss_vib is not None:
+            value = float(self.loss_vib)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"loss_vib of no control must be finite and > 0, got {value}")
+            object.__setattr__(self, "loss_vib", value)
 
 
 def reference_from_uncontrolled(
@@ -196,17 +469,22 @@ def reference_from_uncontrolled(
     q: np.ndarray,
     q_hat: np.ndarray | None,
     *,
-    probe_shapes: np.ndarray,
+    shapes: np.ndarray | None = None,
     motion_end_s: float,
     frequencies_hz: np.ndarray | Sequence[float],
+    costs: PeriodCosts | None = None,
+    probe_shapes: np.ndarray | None = None,
 ) -> Reference:
     """`Reference` from the uncontrolled run: t (N,), q (N, 3, r), q̂ (N, 3, r_ctrl) or
-    None, `frequencies_hz` (2,) or (3, 2) the f_1, f_2 searched (±10 %) in q̂'s spectra."""
+    None, `shapes` (3, r) the mode shapes at the point read (the run's metrics must read
+    the same), `frequencies_hz` (2,) or (3, 2) the f_1, f_2 searched (±10 %) in q̂'s
+    spectra, `costs` the run's period costs (for `loss_vib`, the score's denominator)."""
+    shapes = _shapes(shapes, probe_shapes)
     t, dt = _time_grid(t)
     q = np.asarray(q, dtype=float)
     if not np.isfinite(q).all():
         raise ValueError("the uncontrolled run has non-finite q")
-    w = probe_deflection(q, probe_shapes)
+    w = probe_deflection(q, shapes)
     residual = t >= motion_end_s
     if not residual.any():
         raise ValueError(f"no sample at or after motion_end_s={motion_end_s!r} s")
@@ -214,24 +492,29 @@ def reference_from_uncontrolled(
     peaks = None
     if q_hat is not None:
         peaks = _mode_peaks(np.asarray(q_hat, dtype=float), dt, freqs)
+    loss_vib = None if costs is None else loss_metrics(costs, t, motion_end_s)["loss_vib"]
     return Reference(
-        residual_peak_m=np.abs(w[residual]).max(axis=0), frequencies_hz=freqs, mode_peaks=peaks
+        residual_peak_m=np.abs(w[residual]).max(axis=0),
+        frequencies_hz=freqs,
+        mode_peaks=peaks,
+        loss_vib=loss_vib,
     )
 
 
 def reference_from_trace(
     trace: Mapping[str, Any],
     *,
-    probe_shapes: np.ndarray,
+    shapes: np.ndarray | None = None,
     motion_end_s: float,
     frequencies_hz: np.ndarray | Sequence[float],
+    probe_shapes: np.ndarray | None = None,
 ) -> Reference:
-    """`reference_from_uncontrolled` of a trace dict (flexjax.trace layout)."""
+    """`reference_from_uncontrolled` of a trace dict (flexjax.trace layout; no costs)."""
     return reference_from_uncontrolled(
         trace["t"],
         trace["q"],
         trace.get("q_hat"),
-        probe_shapes=probe_shapes,
+        shapes=_shapes(shapes, probe_shapes),
         motion_end_s=motion_end_s,
         frequencies_hz=frequencies_hz,
     )
@@ -246,19 +529,33 @@ def rollout_metrics(
     q_hat: np.ndarray | None,
     *,
     omega: np.ndarray,
-    probe_shapes: np.ndarray,
+    shapes: np.ndarray | None = None,
     motion_end_s: float,
     reference: Reference,
     frequencies_hz: np.ndarray | Sequence[float] | None = None,
     controlled_links: Iterable[int] = (0, 1, 2),
+    costs: PeriodCosts | None = None,
+    v_saturation: float | None = None,
+    probe_shapes: np.ndarray | None = None,
+    hold_last: bool = False,
 ) -> dict[str, Any]:
     """Metrics of one run (module docstring): t (N,), q and q̇ (N, 3, r), v_act and
-    w_patch (N, 3, m), q̂ (N, 3, r_ctrl) or None, omega (3, r) rad/s, probe_shapes (3, r).
+    w_patch (N, 3, m), q̂ (N, 3, r_ctrl) or None, omega (3, r) rad/s, `shapes` (3, r) the
+    mode shapes at the point the deflection metrics read (`ModelConstants.tip_shapes`
+    for MODEL.md §7; the reference must read the same point).
 
     `frequencies_hz` defaults to the reference's, and must equal them if given.
-    `controlled_links` are 0-based. Returns {"diverged", "diverged_at_s", every key of
+    `controlled_links` are 0-based. `costs` (the run's period costs) give the losses, and
+    with `reference.loss_vib` the score (None without). `v_saturation` (V, the amplifier
+    limit) turns on the saturated-limit-cycle check and adds "diverged_reason".
+    `hold_last`: the last row of `v_act` holds for one sample interval like every other
+    (records of whole control periods, as the harness's: v_rms is then the RMS over all N
+    rows, the budget `flexjax.bound` uses); False: it holds for no time (a trace).
+
+    Returns {"diverged", "diverged_at_s", ["diverged_reason",] every key of
     `metric_keys(controlled_links)`} with float values (None if diverged).
     """
+    shapes = _shapes(shapes, probe_shapes)
     controlled = _check_links(controlled_links)
     freqs = reference.frequencies_hz
     if frequencies_hz is not None and not np.allclose(_frequencies(frequencies_hz), freqs):
@@ -272,16 +569,24 @@ def rollout_metrics(
     for name, a in (("q", q), ("q_dot", q_dot), ("v_act", v_act), ("w_patch", w_patch)):
         if a.ndim != 3 or a.shape[:2] != (n, N_LINKS):
             raise ValueError(f"{name} must have shape (N={n}, 3, ·), got {a.shape}")
-    states = [q, q_dot, v_act]
+    states = [q, q_dot]
     if q_hat is not None:
         q_hat = np.asarray(q_hat, dtype=float)
         if q_hat.ndim != 3 or q_hat.shape[:2] != (n, N_LINKS):
             raise ValueError(f"q_hat must have shape (N={n}, 3, r_ctrl), got {q_hat.shape}")
         states.append(q_hat)
     keys = metric_keys(controlled)
-    diverged_at = find_divergence(t, w_patch, *states)
-    if diverged_at is not None:
-        return {"diverged": True, "diverged_at_s": diverged_at, **dict.fromkeys(keys)}
+    found = divergence(
+        t, w_patch, *states, v_act=v_act, v_saturation=v_saturation, motion_end_s=motion_end_s
+    )
+    status: dict[str, Any] = {
+        "diverged": found is not None,
+        "diverged_at_s": None if found is None else found[0],
+    }
+    if v_saturation is not None:
+        status["diverged_reason"] = None if found is None else found[1]
+    if found is not None:
+        return {**status, **dict.fromkeys(keys)}
 
     motion = t < motion_end_s
     residual = ~motion
@@ -290,7 +595,7 @@ def rollout_metrics(
             f"motion_end_s={motion_end_s!r} s leaves no motion or no residual sample "
             f"in t = [{t[0]}, {t[-1]}] s"
         )
-    w = probe_deflection(q, probe_shapes)  # (N, 3)
+    w = probe_deflection(q, shapes)  # (N, 3)
     per_link: dict[str, np.ndarray | list[float | None]] = {
         "rms_motion_mm": 1e3 * np.sqrt(np.mean(w[motion] ** 2, axis=0)),
         "rms_residual_mm": 1e3 * np.sqrt(np.mean(w[residual] ** 2, axis=0)),
@@ -310,9 +615,13 @@ def rollout_metrics(
             100.0 * (1.0 - peaks[i, j] / reference.mode_peaks[i, j]) if available else None
             for i in range(N_LINKS)
         ]
-    hold = np.diff(t)  # v_act row n holds over [t_n, t_{n+1}); the last row holds for no time
-    v2 = np.einsum("n,nlm->lm", hold, v_act[:-1] ** 2)  # (3, m) ∫V² dt per patch
-    duration = t[-1] - t[0]
+    if hold_last:  # every row is a whole period's held voltage (the kernel's records)
+        hold = np.full(n, dt)
+        duration = n * dt
+    else:  # v_act row n holds over [t_n, t_{n+1}); the last row holds for no time
+        hold = np.append(np.diff(t), 0.0)
+        duration = t[-1] - t[0]
+    v2 = np.einsum("n,nlm->lm", hold, v_act**2)  # (3, m) ∫V² dt per patch
     per_link["v_peak"] = np.abs(v_act).max(axis=(0, 2))
     per_link["v_rms"] = np.sqrt(v2.mean(axis=1) / duration)
     per_link["control_energy"] = v2.sum(axis=1)
@@ -320,7 +629,11 @@ def rollout_metrics(
     power = (omega**2 * q**2 + q_dot**2).sum(axis=-1)  # (N, 3)
     per_link["vib_energy"] = np.trapezoid(power, t, axis=0)
 
-    out: dict[str, Any] = {"diverged": False, "diverged_at_s": None}
+    losses = dict.fromkeys(LOSS_KEYS) if costs is None else loss_metrics(costs, t, motion_end_s)
+    score = None
+    if losses["loss_vib"] is not None and reference.loss_vib is not None:
+        score = losses["loss_vib"] / reference.loss_vib
+    out: dict[str, Any] = {**status, "loss": losses["loss"]}
     out["rms_motion_mm"] = _mean(per_link["rms_motion_mm"])
     out["rms_residual_mm"] = _mean(per_link["rms_residual_mm"])
     out["peak_residual_mm"] = float(np.max(per_link["peak_residual_mm"]))
@@ -331,7 +644,10 @@ def rollout_metrics(
     out["v_rms"] = float(np.sqrt(v2.mean() / duration))
     out["control_energy"] = float(v2.sum())
     out["vib_energy"] = float(np.sum(per_link["vib_energy"]))
-    for key in METRIC_KEYS:
+    for key in ("loss_vib", "loss_motion", "loss_residual"):
+        out[key] = losses[key]
+    out["score"] = score
+    for key in _PER_LINK_KEYS:
         links = controlled if key in _REDUCTION_KEYS else range(N_LINKS)
         for i in links:
             value = per_link[key][i]
@@ -339,7 +655,7 @@ def rollout_metrics(
     bad = [k for k, v in out.items() if isinstance(v, float) and math.isnan(v)]
     if bad:
         raise ValueError(f"metrics {bad} are NaN; check the inputs and the reference")
-    assert tuple(k for k in out if k not in ("diverged", "diverged_at_s")) == keys
+    assert tuple(k for k in out if k not in _STATUS_KEYS) == keys
     return out
 
 
@@ -349,10 +665,12 @@ def trace_metrics(
     motion_end_s: float,
     frequencies_hz: np.ndarray | Sequence[float] | None,
     controlled_links: Iterable[int],
-    probe_shapes: np.ndarray,
+    shapes: np.ndarray,
     omega: np.ndarray,
+    v_saturation: float | None = None,
 ) -> dict[str, Any]:
-    """`rollout_metrics` of a trace dict (flexjax.trace layout; `q_hat` optional)."""
+    """`rollout_metrics` of a trace dict (flexjax.trace layout; `q_hat` optional; a trace
+    holds no period costs, so no losses)."""
     return rollout_metrics(
         trace["t"],
         trace["q"],
@@ -361,11 +679,12 @@ def trace_metrics(
         trace["w_patch"],
         trace.get("q_hat"),
         omega=omega,
-        probe_shapes=probe_shapes,
+        shapes=shapes,
         motion_end_s=motion_end_s,
         reference=reference,
         frequencies_hz=frequencies_hz,
         controlled_links=controlled_links,
+        v_saturation=v_saturation,
     )
 
 
@@ -378,24 +697,32 @@ def batch_metrics(
     q_hat: np.ndarray | None,
     *,
     omega: np.ndarray,
-    probe_shapes: np.ndarray,
+    shapes: np.ndarray | None = None,
     motion_end_s: float | Sequence[float],
     reference: Reference | Sequence[Reference],
     frequencies_hz: np.ndarray | Sequence[float] | None = None,
     controlled_links: Iterable[int] = (0, 1, 2),
+    costs: Sequence[PeriodCosts] | None = None,
+    v_saturation: float | None = None,
+    probe_shapes: np.ndarray | None = None,
+    hold_last: bool = False,
 ) -> list[dict[str, Any]]:
     """`rollout_metrics` of B runs: q, q̇, v_act, w_patch, q̂ carry a leading batch axis.
 
-    Shared or per run (leading axis B): t ((N,) or (B, N)), omega and probe_shapes
-    ((3, r) or (B, 3, r)), motion_end_s (float or B floats), reference (one or B).
+    Shared or per run (leading axis B): t ((N,) or (B, N)), omega and shapes ((3, r) or
+    (B, 3, r)), motion_end_s (float or B floats), reference (one or B); `costs` one
+    `PeriodCosts` per run or None.
     """
+    shapes = _shapes(shapes, probe_shapes)
     q = np.asarray(q)
     b = q.shape[0]
-    t, omega, probe_shapes = np.asarray(t), np.asarray(omega), np.asarray(probe_shapes)
+    t, omega = np.asarray(t), np.asarray(omega)
     ends = np.broadcast_to(np.asarray(motion_end_s, dtype=float), (b,))
     refs = [reference] * b if isinstance(reference, Reference) else list(reference)
     if len(refs) != b:
         raise ValueError(f"got {len(refs)} references for a batch of {b}")
+    if costs is not None and len(costs) != b:
+        raise ValueError(f"got {len(costs)} period costs for a batch of {b}")
     controlled = _check_links(controlled_links)
 
     def pick(a: np.ndarray, shared_ndim: int, k: int) -> np.ndarray:
@@ -410,29 +737,39 @@ def batch_metrics(
             np.asarray(w_patch)[k],
             None if q_hat is None else np.asarray(q_hat)[k],
             omega=pick(omega, 2, k),
-            probe_shapes=pick(probe_shapes, 2, k),
+            shapes=pick(shapes, 2, k),
             motion_end_s=float(ends[k]),
             reference=refs[k],
             frequencies_hz=frequencies_hz,
             controlled_links=controlled,
+            costs=None if costs is None else costs[k],
+            v_saturation=v_saturation,
+            hold_last=hold_last,
         )
         for k in range(b)
     ]
 
 
-def summarize(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def summarize(
+    runs: Sequence[Mapping[str, Any]], seed: int = 0, intervals: Sequence[str] = ("score",)
+) -> dict[str, Any]:
     """Mean of each metric over the non-diverged runs, its spread as "KEY.std" (population
     std, numpy's default), "n_runs" and "n_diverged".
 
     A key with no numeric value among those runs gets None for both; a key with an `inf`
-    value (an unsettled run) gets mean and std `inf`.
+    value (an unsettled run) gets mean and std `inf`. For each key of `intervals` with
+    finite values, "KEY.ci_low" and "KEY.ci_high": the 95 % bootstrap interval of the
+    mean (`bootstrap_interval` with `seed`). With "v_rms": "v_rms.pooled", the set's
+    budget (`pooled_v_rms`). With "settling_s": "settling_s.median" and
+    "settling_s.settled", the fraction of the runs whose settling time is finite.
     """
     runs = list(runs)
     ok = [r for r in runs if not r.get("diverged", False)]
     keys: dict[str, None] = {}
     for r in runs:
-        keys.update(dict.fromkeys(k for k in r if k not in ("diverged", "diverged_at_s")))
+        keys.update(dict.fromkeys(k for k in r if k not in _STATUS_KEYS))
     out: dict[str, Any] = {"n_runs": len(runs), "n_diverged": len(runs) - len(ok)}
+    extra: dict[str, Any] = {}
     for key in keys:
         values = np.array([r[key] for r in ok if r.get(key) is not None], dtype=float)
         if values.size == 0:
@@ -445,7 +782,28 @@ def summarize(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             mean, std = float(values.mean()), float(values.std())
         out[key] = mean
         out[f"{key}.std"] = std
+        finite = values.size > 0 and bool(np.isfinite(values).all())
+        if key in intervals:
+            low, high = bootstrap_interval(values, seed=seed) if finite else (None, None)
+            extra[f"{key}.ci_low"], extra[f"{key}.ci_high"] = low, high
+        if key == "v_rms":
+            extra["v_rms.pooled"] = pooled_v_rms(values) if finite else None
+        if key == "settling_s":
+            extra["settling_s.median"] = float(np.median(values)) if values.size else None
+            settled = float(np.mean(np.isfinite(values))) if values.size else None
+            extra["settling_s.settled"] = settled
+    out.update(extra)
     return out
+
+
+def _shapes(shapes: np.ndarray | None, probe_shapes: np.ndarray | None) -> np.ndarray:
+    """The `shapes` argument (or its old name `probe_shapes`), exactly one of them."""
+    if (shapes is None) == (probe_shapes is None):
+        raise TypeError(
+            "pass the mode shapes of the point read as shapes= (tip_shapes for MODEL.md §7, "
+            "probe_shapes for 3L/4); probe_shapes= is its old name, not a second argument"
+        )
+    return np.asarray(shapes if shapes is not None else probe_shapes, dtype=float)
 
 
 def _check_links(links: Iterable[int]) -> tuple[int, ...]:

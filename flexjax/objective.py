@@ -32,7 +32,14 @@ from jax import Array
 from flexjax.constants import ModelConstants
 from flexjax.plant import PlantState, modal_energy, patch_deflection, tip_deflection
 
-__all__ = ["DEFAULT_WEIGHTS", "ObjectiveWeights", "cost_rate", "vibration_rate", "phase_weight"]
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "ObjectiveWeights",
+    "cost_rate",
+    "phase_weight",
+    "vibration_rate",
+    "voltage_rate",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +98,24 @@ def phase_weight(weights: ObjectiveWeights, since_stop: Array) -> Array:
     return jnp.where(residual, weights.residual * (1 + weights.settling * late), weights.motion)
 
 
+def voltage_rate(
+    weights: ObjectiveWeights, v_saturation: Array, v_cmd: Array, v_act: Array
+) -> Array:
+    """The voltage terms of the cost rate (1/s): effort · mean((V_a / V_ref)²) +
+    saturation · mean(relu(|V_cmd| − V_sat)² / V_ref²), over the patches of `v_cmd` and
+    `v_act` (3, m), with the amplifier limit `v_saturation` (V, scalar).
+
+    The one definition of these terms: `cost_rate` adds them to the vibration term, and
+    the harness (`train.harness`) uses it to rebuild the full loss from the recorded
+    voltages of a run whose kernel summed only the vibration part. The voltages are held
+    over a control period, so over one period the terms sum to this rate times T_c.
+    """
+    effort = weights.effort * jnp.mean((v_act / weights.voltage_ref_v) ** 2)
+    excess = jax.nn.relu(jnp.abs(v_cmd) - v_saturation) / weights.voltage_ref_v
+    saturation = weights.saturation * jnp.mean(excess**2)
+    return effort + saturation
+
+
 def cost_rate(
     weights: ObjectiveWeights,
     constants: ModelConstants,
@@ -111,7 +136,4 @@ def cost_rate(
     Returns a scalar; multiply by the time it holds for (the plant step dt).
     """
     vibration = phase_weight(weights, since_stop) * vibration_rate(weights, constants, q, q_dot)
-    effort = weights.effort * jnp.mean((v_act / weights.voltage_ref_v) ** 2)
-    excess = jax.nn.relu(jnp.abs(v_cmd) - constants.v_saturation) / weights.voltage_ref_v
-    saturation = weights.saturation * jnp.mean(excess**2)
-    return vibration + effort + saturation
+    return vibration + voltage_rate(weights, constants.v_saturation, v_cmd, v_act)

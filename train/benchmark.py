@@ -457,7 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--agents", default=DEFAULT_AGENTS, help="folder of train.rl runs, <algo>/model.zip"
     )
     p.add_argument("--train-timesteps", type=int, default=None, help="short run when no agent")
-    p.add_argument("--noise", type=float, default=0.0, help="sensor noise σ (V) for everyone")
+    p.add_argument("--noise", type=float, default=0.005, help="sensor noise σ (V) for all (0: off)")
     p.add_argument("--seed", type=int, default=0, help="seed of the test split's members")
     p.add_argument("--devices", type=int, default=None, help="shard classical rollouts")
     p.add_argument("--no-tune", action="store_true", help="skip tuned EMC")

@@ -21,15 +21,30 @@ Two ways to run a candidate, one record format:
   the members, the policy called once per env step on the host).
 
 Both run `flexjax.loop.control_step` and record, per control sample, q and q̇, the
-commanded and applied voltages and the period's cost (the objective summed on the plant
-grid). Both draw member b's sensor noise from the same key (`envs.functional.episode_key`
-of the member's reset key), so a zero policy through the environment and "none" through
-`rollout_batch` give the same records to round-off, noise included. The metrics
-(`flexjax.metrics`) and the loss (Σ of the period costs) come from the records by the
-same code for both paths. Spectral reductions use one controller-independent modal
-estimate for everyone: q̂ = W_s V_s with the nominal modal filter and the noise-free
-sensor voltages of the member's plant; references (uncontrolled residual peak, spectral
-peaks) come from "none" on the same member, which always runs first.
+commanded and applied voltages and the period's costs: the kernel sums the objective
+with `weights.vibration_only()` on the plant grid (the period's part of `loss_vib`), and
+the voltage terms, constant over a period, are added from the recorded voltages by
+`flexjax.objective.voltage_rate` (the function `cost_rate` itself uses), so that `loss`
+is the full objective to round-off. Both draw member b's sensor noise from the same key
+(`envs.functional.episode_key` of the member's reset key), so a zero policy through the
+environment and "none" through `rollout_batch` give the same records to round-off,
+noise included. The metrics (`flexjax.metrics`: the tip deflection w(L), the losses, the
+score) come from the records by the same code for both paths. Spectral reductions use
+one controller-independent modal estimate for everyone: q̂ = W_s V_s with the nominal
+modal filter and the noise-free sensor voltages of the member's plant; references
+(uncontrolled residual peak at the tip, spectral peaks, loss_vib) come from "none" on
+the same member, with the same plant and noise draw, which always runs first. "none"'s
+runs also carry `qs_share`, the member's quasi-static share (`flexjax.drive.quasi_static`
+at the control samples of the member's motion, `MemberSet.motion_samples`).
+
+The loss is split at the stop by the kernel's own phase: a period counts as residual
+when its first plant step has since_stop ≥ 0. Every member of the default sets stops on
+a control sample (0.2 s and 1.001 s on the 1 ms grid), so the split is exact; a stop
+between samples would put its straddling period into `loss_motion` (`flexjax.metrics`).
+A rollout whose applied voltage sits at the amplifier limit on one patch for more than
+10 % of the residual samples is diverged (a saturated limit cycle, `diverged_reason`),
+as a non-finite or over-5-mm one is; the limit is the amplifier's (`saturation`), not a
+candidate's lower `voltage_limit`.
 """
 
 from __future__ import annotations
@@ -47,10 +62,17 @@ import numpy as np
 
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.control import modal_coordinates, modal_filter_matrix, no_control
-from flexjax.drive import Drive, rigid_drive, sample_motion
+from flexjax.drive import Drive, quasi_static, rigid_drive, sample_motion
+from flexjax.kinematics import JointMotion
 from flexjax.loop import Sample, SensorNoise
-from flexjax.metrics import reference_from_uncontrolled, rollout_metrics, summarize
-from flexjax.objective import ObjectiveWeights
+from flexjax.metrics import (
+    PeriodCosts,
+    quasi_static_share,
+    reference_from_uncontrolled,
+    rollout_metrics,
+    summarize,
+)
+from flexjax.objective import ObjectiveWeights, voltage_rate
 from flexjax.params import PlantParams
 from flexjax.plant import PlantState, patch_deflection, sensor_voltages
 from flexjax.randomize import DRAWN_LEAVES, PlantSpread, draw, draw_axes
@@ -91,13 +113,15 @@ class HarnessConfig:
     at 1 ms) is the size of the metrics' modal estimate and the classical controllers'
     default; `cutoff_hz` (None: min(2 kHz, 0.4/T)) the "estimated" velocity filter's.
     `spread` is the perturbed set's plant spread (`flexjax.randomize.PlantSpread`,
-    MODEL.md §5). The sets are drawn from the test split with `seed`."""
+    MODEL.md §5). The sets are drawn from the test split with `seed`. `sensor_noise` is
+    the σ (V) of the white noise on every sensor, for every candidate: MODEL.md §7's
+    5 mV for comparisons by default, 0 for noise-free runs."""
 
     control_period: float = 1e-3
     dt: float = 1e-4
     r_sim: int = 5
     saturation: float = 150.0
-    sensor_noise: float = 0.0
+    sensor_noise: float = 0.005
     r_ctrl: int | None = None
     cutoff_hz: float | None = None
     n_random_smooth: int = 8
@@ -147,6 +171,9 @@ class MemberSet:
     n_samples: int  # N_c control samples
     reset_keys: jax.Array  # (B, 2) each member's env reset key; its noise key follows
     initial_state: PlantState | None = None  # (B, 3, r); None: at rest
+    # The joint motion at the control samples, leaves (B, N_c + 1, 3) (`SampledMotion.
+    # samples`; for qs_share). None: recomputed from the trajectories when needed.
+    motion_samples: JointMotion | None = None
 
     @property
     def size(self) -> int:
@@ -220,6 +247,7 @@ def make_member_set(
         n_samples=motions[0].since_stop.shape[0] // params.substeps,
         reset_keys=reset_keys,
         initial_state=initial_state,
+        motion_samples=stacked.samples,
     )
     return members, drive
 
@@ -257,6 +285,11 @@ def member_trajectories(config: HarnessConfig = HarnessConfig(), dtype=None) -> 
     }
 
 
+def _member_keys(key: jax.Array, n: int) -> jax.Array:
+    """(n, ...) keys fold_in(key, b), b < n: member b's key does not depend on n."""
+    return jax.vmap(lambda b: jax.random.fold_in(key, b))(jnp.arange(n))
+
+
 def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
     """The member sets of `config` (deterministic in its seed)."""
     params = config.plant_params()
@@ -264,7 +297,9 @@ def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
     nominal = model_constants(params, dtype=dtype)
     trajectories = member_trajectories(config, dtype)
     plant_key = jax.random.fold_in(jax.random.key(config.seed), 2)
-    plant_keys = jax.random.split(plant_key, max(config.n_perturbed, 1))[: config.n_perturbed]
+    # fold_in per member, not split: a smaller suite (the quick profile) is then a prefix
+    # of the default one, member for member (plant and noise), as the frozen set requires.
+    plant_keys = _member_keys(plant_key, config.n_perturbed)
     drawn = jax.vmap(lambda k: draw(k, nominal, config.spread))(plant_keys)
     drawn = nominal.replace(**{k: getattr(drawn, k) for k in DRAWN_LEAVES})
     groups = [(name, trajectories[name], None) for name in NOMINAL_SETS]
@@ -277,7 +312,7 @@ def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
         n = len(trajectories)
         perturbed = plants is not None
         plants = _broadcast_plants(nominal, n) if plants is None else plants
-        keys = jax.random.split(jax.random.fold_in(reset_root, index), n)
+        keys = _member_keys(jax.random.fold_in(reset_root, index), n)
         members, drives[name] = make_member_set(name, trajectories, plants, params, perturbed, keys)
         sets.append(members)
     r_ctrl = config.controlled_modes(nominal)
@@ -353,17 +388,37 @@ def zero_policy(n_actions: int = 9) -> Policy:
 @dataclasses.dataclass
 class Records:
     """Per control sample n of each member: the state at the sample, the voltages held
-    over its period and the period's cost (the objective on the plant grid)."""
+    over its period and the period's costs: `cost_vib`, the kernel's sum on the plant
+    grid of the objective with `weights.vibration_only()`, and `cost_voltage`, the
+    period's voltage terms (`flexjax.objective.voltage_rate` × T_c, from the command and
+    the applied voltage the kernel saw, with its amplifier or voltage limit)."""
 
     q: np.ndarray  # (B, N_c, 3, r)
     q_dot: np.ndarray  # (B, N_c, 3, r)
     v_cmd: np.ndarray  # (B, N_c, 3, m) commanded
     v_act: np.ndarray  # (B, N_c, 3, m) applied (after saturation or the voltage limit)
-    cost: np.ndarray  # (B, N_c)
+    cost_vib: np.ndarray  # (B, N_c)
+    cost_voltage: np.ndarray  # (B, N_c)
+
+    @property
+    def cost(self) -> np.ndarray:
+        """(B, N_c) the period's full cost (the objective with every weight)."""
+        return self.cost_vib + self.cost_voltage
 
 
 def _record(constants: ModelConstants, sample: Sample) -> tuple:
     return sample.state.q, sample.state.q_dot, sample.v_cmd, sample.v_act, sample.cost
+
+
+@functools.partial(jax.jit, static_argnames=("weights",))
+def _voltage_costs(weights, v_saturation, v_cmd, v_act, period):
+    """(B, N_c) the voltage terms of every period: `voltage_rate` of its held voltages
+    (B, N_c, 3, m) × the period (s), with each member's limit `v_saturation` (() or (B,))."""
+    limits = jnp.broadcast_to(jnp.asarray(v_saturation, v_act.dtype), v_act.shape[:1])
+    rate = jax.vmap(  # members
+        jax.vmap(lambda c, a, v: voltage_rate(weights, v, c, a), in_axes=(0, 0, None))
+    )(v_cmd, v_act, limits)
+    return rate * period
 
 
 def noise_keys(s: MemberSet) -> jax.Array:
@@ -437,12 +492,19 @@ def run_classical(
         axes = (_member_axes(constants), 0, 0, 0)  # the members' leaves: whole shards
         inputs = _pad(inputs, axes, s.size, mesh.devices.size)
     constants, drive, initial, noise = inputs
+    weights = suite.config.weights
     recorded = _classical(
-        candidate.controller, suite.config.weights, constants, drive, candidate.params,
+        candidate.controller, weights.vibration_only(), constants, drive, candidate.params,
         candidate.state, initial, noise, mesh=mesh,
     )  # fmt: skip
     q, q_dot, v_cmd, v_act, cost = (np.asarray(x)[: s.size] for x in recorded)
-    return Records(q=q, q_dot=q_dot, v_cmd=v_cmd, v_act=v_act, cost=cost)
+    limits = np.asarray(constants.v_saturation)
+    limits = limits[: s.size] if limits.ndim else limits
+    voltage = _voltage_costs(weights, limits, v_cmd, v_act, suite.params.control_period)
+    return Records(
+        q=q, q_dot=q_dot, v_cmd=v_cmd, v_act=v_act, cost_vib=cost,
+        cost_voltage=np.asarray(voltage),
+    )  # fmt: skip
 
 
 # Constructor arguments of the environment that the suite fixes (the policy's are overridden).
@@ -474,7 +536,9 @@ def _env_params(suite: Suite, s: MemberSet, env_kwargs: Mapping[str, Any]):
         saturation=suite.config.saturation,
         sensor_noise=suite.config.sensor_noise,
         control_period=suite.config.control_period,
-        reward_weights=suite.config.weights,
+        # The env's cost is the kernel's: its vibration part here (`Records.cost_vib`);
+        # the voltage terms come from the recorded voltages, as on the classical path.
+        reward_weights=suite.config.weights.vibration_only(),
         # A perturbed set needs the pool of plant-free forcing, which each episode
         # integrates with its own plant; the members' plants replace the drawn ones.
         randomize=dataclasses.asdict(suite.config.spread) if s.perturbed else None,
@@ -504,7 +568,7 @@ def run_policy(suite: Suite, name: str, candidate: Policy) -> Records:
     bound = 1.0 if limit is None else np.minimum(1.0, limit / scale)[:, None]  # (B, 1)
     if candidate.reset is not None:
         candidate.reset()
-    q, q_dot, v_cmd, v_act, cost = [], [], [], [], []
+    q, q_dot, v_cmd, v_kernel, v_act, cost = [], [], [], [], [], []
     obs = np.asarray(obs)
     for n in range(s.n_samples):
         action = np.asarray(candidate.act(obs), dtype=np.float32)
@@ -520,18 +584,28 @@ def run_policy(suite: Suite, name: str, candidate: Policy) -> Records:
         q.append(states.plant_state.q)
         q_dot.append(states.plant_state.q_dot)
         v_cmd.append(commanded)
+        v_kernel.append(applied)  # what the environment's kernel commands (× scale)
         obs, states, info = _policy_step(states, applied, params)
         v_act.append(info["v_act"])
         cost.append(info["cost"])
         obs = np.asarray(obs)
     shape = (s.size, s.n_samples, 3, -1)
     stack = lambda xs: np.moveaxis(np.asarray(jnp.stack(xs)), 0, 1)  # noqa: E731
+    records_v_act = stack(v_act).reshape(shape)
+    # The kernel's command: the applied action (after the voltage limit), clipped to
+    # [−1, 1] and scaled in the plant's dtype, as envs.functional.step forms it.
+    kernel = np.clip(np.moveaxis(np.stack(v_kernel), 0, 1).astype(records_v_act.dtype), -1, 1)
+    voltage = _voltage_costs(
+        suite.config.weights, params.constants.v_saturation, (kernel * scale).reshape(shape),
+        records_v_act, suite.params.control_period,
+    )  # fmt: skip
     return Records(
         q=stack(q),
         q_dot=stack(q_dot),
         v_cmd=(np.moveaxis(np.stack(v_cmd), 0, 1) * scale).reshape(shape),
-        v_act=stack(v_act).reshape(shape),
-        cost=stack(cost),
+        v_act=records_v_act,
+        cost_vib=stack(cost),
+        cost_voltage=np.asarray(voltage),
     )
 
 
@@ -570,34 +644,73 @@ def _deflection_and_estimate(s: MemberSet, modal_filter, q) -> tuple[np.ndarray,
     return tuple(np.stack([np.asarray(p[i]) for p in parts]) for i in range(2))
 
 
+def _residual_periods(suite: Suite, s: MemberSet) -> np.ndarray:
+    """(B, N_c) bool: whether each period counts after the stop, by the kernel's phase
+    (since_stop ≥ 0 at the period's first plant step, as `flexjax.objective` weighs it)."""
+    since = np.asarray(suite.drives[s.name].since_stop)
+    since = np.broadcast_to(since, (s.size, since.shape[-1]))
+    return since.reshape(s.size, s.n_samples, suite.params.substeps)[..., 0] >= 0
+
+
+def _motion_samples(suite: Suite, s: MemberSet) -> JointMotion:
+    """The members' joint motion at the control samples, leaves (B, N_c + 1, 3)."""
+    if s.motion_samples is not None:
+        return s.motion_samples
+    p = suite.params
+    duration = s.n_samples * p.control_period
+    samples = [
+        sample_motion(t, p.geometry, p.dt, p.substeps, duration=duration).samples
+        for t in s.trajectories
+    ]
+    return jax.tree.map(lambda *x: jnp.stack(x), *samples)
+
+
+def _quasi_static_q(suite: Suite, s: MemberSet) -> np.ndarray:
+    """q_qs = f / ω² (B, N_c, 3, r) of each member's motion on its own plant, at the
+    control samples (`flexjax.drive.quasi_static`)."""
+    q_qs = jax.vmap(quasi_static, in_axes=(draw_axes(s.constants), 0))(
+        s.constants, _motion_samples(suite, s)
+    )
+    return np.asarray(q_qs)[:, : s.n_samples]
+
+
 def set_metrics(
     suite: Suite, name: str, records: Records, reference: Records | None = None
 ) -> list[dict[str, Any]]:
-    """MODEL.md §7 metrics and "loss" (Σ of the period costs) of each member of set
-    `name`; `reference` is the uncontrolled records of the same set (None: `records` are
-    the uncontrolled run)."""
+    """MODEL.md §7 metrics of each member of set `name` (`flexjax.metrics.rollout_metrics`:
+    tip deflection, losses, score, voltages, the limit-cycle check); `reference` is the
+    uncontrolled records of the same set, with the same plants and noise draws (None:
+    `records` are the uncontrolled run, whose runs then also carry `qs_share`)."""
     s = suite.set(name)
+    uncontrolled = reference is None
     reference = records if reference is None else reference
     period = suite.params.control_period
     t = np.arange(s.n_samples) * period
-    probe = np.asarray(suite.nominal.probe_shapes)
+    tip = np.asarray(suite.nominal.tip_shapes)
     omega = np.asarray(s.constants.omega)
+    residual = _residual_periods(suite, s)
+    v_saturation = float(suite.params.v_saturation)
     w_patch, q_hat = _deflection_and_estimate(s, suite.modal_filter, records.q)
     _, q_hat_ref = _deflection_and_estimate(s, suite.modal_filter, reference.q)
-    losses = np.sum(records.cost, axis=-1)
+    q_qs = _quasi_static_q(suite, s) if uncontrolled else None
     out = []
     for b in range(s.size):
         freqs = omega[b, :, :2] / (2 * math.pi)
+        end = float(s.motion_end_s[b])
+        ref_costs = PeriodCosts(reference.cost_vib[b], reference.cost_voltage[b], residual[b])
         ref = reference_from_uncontrolled(
-            t, reference.q[b], q_hat_ref[b], probe_shapes=probe,
-            motion_end_s=float(s.motion_end_s[b]), frequencies_hz=freqs,
+            t, reference.q[b], q_hat_ref[b], shapes=tip, motion_end_s=end,
+            frequencies_hz=freqs, costs=ref_costs,
         )  # fmt: skip
+        costs = PeriodCosts(records.cost_vib[b], records.cost_voltage[b], residual[b])
         m = rollout_metrics(
             t, records.q[b], records.q_dot[b], records.v_act[b], w_patch[b], q_hat[b],
-            omega=omega[b], probe_shapes=probe, motion_end_s=float(s.motion_end_s[b]),
-            reference=ref,
+            omega=omega[b], shapes=tip, motion_end_s=end, reference=ref, costs=costs,
+            v_saturation=v_saturation, hold_last=True,
         )  # fmt: skip
-        m["loss"] = None if m["diverged"] else float(losses[b])
+        if uncontrolled:
+            share = quasi_static_share(t, records.q[b], q_qs[b], tip, end)
+            m.update(dict.fromkeys(share) if m["diverged"] else share)
         out.append(m)
     return out
 
@@ -611,7 +724,8 @@ class Evaluation:
     records: dict[str, dict[str, Records]]  # candidate → set → records (kept when asked)
 
     def summary(self, candidate: str, sets: Sequence[str] = NOMINAL_SETS) -> dict[str, Any]:
-        """`flexjax.metrics.summarize` over the members of `sets` (mean and KEY.std)."""
+        """`flexjax.metrics.summarize` over the members of `sets`: mean and KEY.std of
+        every key, the score's 95 % bootstrap interval (seed 0), the pooled v_rms."""
         runs = [
             m for name in sets if name in self.runs[candidate] for m in self.runs[candidate][name]
         ]
@@ -651,7 +765,8 @@ def evaluate(
                 raise TypeError(f"candidate {name!r} is neither Classical nor Policy")
             if name == "none":
                 uncontrolled[s.name] = rec
-            runs[name][s.name] = set_metrics(suite, s.name, rec, uncontrolled[s.name])
+            reference_records = None if name == "none" else uncontrolled[s.name]
+            runs[name][s.name] = set_metrics(suite, s.name, rec, reference_records)
             if keep_records or name == "none":
                 records[name][s.name] = rec
     return Evaluation(

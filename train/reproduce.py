@@ -21,7 +21,9 @@ Metric definitions (flexjax.metrics): motion end = `trajectory.motion_time`; ref
 the uncontrolled run of the same case; f_1, f_2 from the model constants; controlled
 links (0, 1, 2) for the simulation and (0,) for the experiment, whose per-link numbers
 (`.link1`) are reported because its headline aggregates include the uncontrolled links.
-The modal responses in the figures are Y_j(3L/4) q̂_ij, the modal filter's estimate as
+The deflection metrics read w(3L/4), the paper's probe (`ModelConstants.probe_shapes`
+passed as `shapes=`), not the tip w(L) that MODEL.md §7 and the benchmark read. The
+modal responses in the figures are Y_j(3L/4) q̂_ij, the modal filter's estimate as
 deflection at the three-quarter point (mm).
 """
 
@@ -154,7 +156,7 @@ def run_case(name: str, n_rev: int = 5, t_ramp: float = 1e-3) -> CaseResult:
     setup = make_controller("emc", constants, drive, r_ctrl=r_ctrl, velocity="ideal", preset=preset)
     gains = setup.params
     w_s = np.asarray(gains.filter)  # (3, r_ctrl, m)
-    probe = np.asarray(constants.probe_shapes)
+    probe = np.asarray(constants.probe_shapes)  # Y_j(3L/4): the deflection the metrics read
     omega = np.asarray(constants.omega)
     t = np.asarray(scenario.t_samples)[:-1]  # the recorded samples (the last is the end)
     freqs = omega[:, :2] / (2 * math.pi)
@@ -171,7 +173,7 @@ def run_case(name: str, n_rev: int = 5, t_ramp: float = 1e-3) -> CaseResult:
     unc = record(_rollout(constants, drive, no_control))
     ctl = record(_rollout(constants, drive, setup.controller, gains, setup.state))
     reference = reference_from_uncontrolled(
-        t, unc["q"], unc["q_hat"], probe_shapes=probe, motion_end_s=motion_end, frequencies_hz=freqs
+        t, unc["q"], unc["q_hat"], shapes=probe, motion_end_s=motion_end, frequencies_hz=freqs
     )
 
     def metrics(a: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -183,7 +185,7 @@ def run_case(name: str, n_rev: int = 5, t_ramp: float = 1e-3) -> CaseResult:
             a["w_patch"],
             a["q_hat"],
             omega=omega,
-            probe_shapes=probe,
+            shapes=probe,  # the paper's figures read 3L/4, not the tip of MODEL.md §7
             motion_end_s=motion_end,
             reference=reference,
             controlled_links=controlled_links,

@@ -1,8 +1,10 @@
 """Metrics (MODEL.md §7) against hand-computed values on synthetic signals.
 
-One mode per link with Y(3L/4) = C, so q = w / C gives any wanted deflection w at 3L/4.
-Grid: N = 1000 samples, dt = 1 ms (t = 0 … 0.999 s), stop at 0.4 s: the motion phase is
-400 samples, the residual 600, both whole periods of 10, 50 and 120 Hz.
+One mode per link with Y = C at the point read (the `shapes` argument), so q = w / C
+gives any wanted deflection w there. Grid: N = 1000 samples, dt = 1 ms (t = 0 … 0.999 s),
+stop at 0.4 s: the motion phase is 400 samples, the residual 600, both whole periods of
+10, 50 and 120 Hz. The tip metrics of the real plant are checked against
+w(L) = Σ Y_j(L) q_j with Y_j of eq. (2) written out independently (tests/flexjax/_reference).
 """
 
 import json
@@ -13,20 +15,33 @@ import pytest
 
 from flexjax.metrics import (
     DIVERGENCE_DEFLECTION_M,
+    DIVERGENCE_REASONS,
+    LOSS_KEYS,
     METRIC_KEYS,
+    NO_CONTROL_KEYS,
+    TABLE_KEYS,
+    PeriodCosts,
     Reference,
     amplitude_spectrum,
     batch_metrics,
+    bootstrap_interval,
+    bound_fraction,
+    divergence,
     find_divergence,
+    find_limit_cycle,
+    loss_metrics,
     metric_keys,
     peak_amplitude,
+    pooled_v_rms,
     probe_deflection,
+    quasi_static_share,
     reference_from_trace,
     reference_from_uncontrolled,
     rollout_metrics,
     summarize,
     trace_metrics,
 )
+from tests.flexjax._reference import mode_shape, pinned_free_roots
 
 DT = 1e-3
 N = 1000
@@ -58,7 +73,7 @@ def run(w=None, v_act=None, q_hat=None):
     )
 
 
-def metrics(arrays, reference=REF, controlled=(0, 1, 2), omega=OMEGA):
+def metrics(arrays, reference=REF, controlled=(0, 1, 2), omega=OMEGA, **kwargs):
     return rollout_metrics(
         arrays["t"],
         arrays["q"],
@@ -67,10 +82,11 @@ def metrics(arrays, reference=REF, controlled=(0, 1, 2), omega=OMEGA):
         arrays["w_patch"],
         arrays["q_hat"],
         omega=omega,
-        probe_shapes=PROBE,
+        shapes=PROBE,
         motion_end_s=T_STOP,
         reference=reference,
         controlled_links=controlled,
+        **kwargs,
     )
 
 
@@ -182,7 +198,7 @@ def test_reference_from_uncontrolled():
         T,
         arrays["q"],
         arrays["q_hat"],
-        probe_shapes=PROBE,
+        shapes=PROBE,
         motion_end_s=T_STOP,
         frequencies_hz=(F1, F2),
     )
@@ -192,11 +208,11 @@ def test_reference_from_uncontrolled():
         ref.mode_peaks, [[1e-3, 4e-4], [2e-3, 5e-4], [3e-3, 6e-4]], rtol=1e-12
     )
     from_trace = reference_from_trace(
-        arrays, probe_shapes=PROBE, motion_end_s=T_STOP, frequencies_hz=[[F1, F2]] * 3
+        arrays, shapes=PROBE, motion_end_s=T_STOP, frequencies_hz=[[F1, F2]] * 3
     )
     np.testing.assert_array_equal(from_trace.mode_peaks, ref.mode_peaks)
     no_q_hat = reference_from_uncontrolled(
-        T, arrays["q"], None, probe_shapes=PROBE, motion_end_s=T_STOP, frequencies_hz=(F1, F2)
+        T, arrays["q"], None, shapes=PROBE, motion_end_s=T_STOP, frequencies_hz=(F1, F2)
     )
     assert no_q_hat.mode_peaks is None
     with pytest.raises(ValueError, match="residual_peak_m"):
@@ -204,7 +220,7 @@ def test_reference_from_uncontrolled():
             T,
             0 * arrays["q"],
             None,
-            probe_shapes=PROBE,
+            shapes=PROBE,
             motion_end_s=T_STOP,
             frequencies_hz=(F1, F2),
         )
@@ -218,7 +234,7 @@ def test_reductions_of_halved_tones():
         T,
         run(w_unc)["q"],
         unc["q_hat"],
-        probe_shapes=PROBE,
+        shapes=PROBE,
         motion_end_s=T_STOP,
         frequencies_hz=(F1, F2),
     )
@@ -248,7 +264,7 @@ def test_reductions_of_halved_tones():
 
 def test_frequencies_must_match_the_reference():
     arrays = run(q_hat=modal_tones([1, 1, 1], [1, 1, 1]))
-    kwargs = dict(omega=OMEGA, probe_shapes=PROBE, motion_end_s=T_STOP, reference=REF)
+    kwargs = dict(omega=OMEGA, shapes=PROBE, motion_end_s=T_STOP, reference=REF)
     args = [arrays[k] for k in ("t", "q", "q_dot", "v_act", "w_patch", "q_hat")]
     rollout_metrics(*args, frequencies_hz=(F1, F2), **kwargs)
     with pytest.raises(ValueError, match="differ from the reference"):
@@ -294,7 +310,7 @@ def test_vib_energy_of_known_modal_motion():
     arrays = dict(run(), q=q, q_dot=q_dot)
     m = rollout_metrics(
         T, q, q_dot, arrays["v_act"], arrays["w_patch"], None,
-        omega=omega, probe_shapes=np.ones((3, 2)), motion_end_s=T_STOP, reference=REF,
+        omega=omega, shapes=np.ones((3, 2)), motion_end_s=T_STOP, reference=REF,
     )  # fmt: skip
     duration = T[-1] - T[0]
     per_link = (omega**2 * amp**2).sum(axis=1) * duration
@@ -304,7 +320,7 @@ def test_vib_energy_of_known_modal_motion():
     q_dot = np.broadcast_to((2.0 * T)[:, None, None], (N, 3, 2))
     m = rollout_metrics(
         T, 0 * q, q_dot, arrays["v_act"], arrays["w_patch"], None,
-        omega=omega, probe_shapes=np.ones((3, 2)), motion_end_s=T_STOP, reference=REF,
+        omega=omega, shapes=np.ones((3, 2)), motion_end_s=T_STOP, reference=REF,
     )  # fmt: skip
     exact = 6 * 4.0 * duration**3 / 3
     assert m["vib_energy"] == pytest.approx(exact + 6 * 4.0 * duration * DT**2 / 6, rel=1e-9)
@@ -340,12 +356,12 @@ def test_no_nan_is_returned_silently():
     with pytest.raises(ValueError, match="no motion or no residual"):
         rollout_metrics(
             T, arrays["q"], arrays["q_dot"], arrays["v_act"], arrays["w_patch"], None,
-            omega=OMEGA, probe_shapes=PROBE, motion_end_s=2.0, reference=REF,
+            omega=OMEGA, shapes=PROBE, motion_end_s=2.0, reference=REF,
         )  # fmt: skip
     with pytest.raises(ValueError, match="uniform"):
         rollout_metrics(
             T**2, arrays["q"], arrays["q_dot"], arrays["v_act"], arrays["w_patch"], None,
-            omega=OMEGA, probe_shapes=PROBE, motion_end_s=T_STOP, reference=REF,
+            omega=OMEGA, shapes=PROBE, motion_end_s=T_STOP, reference=REF,
         )  # fmt: skip
     m = metrics(arrays)
     assert not any(isinstance(v, float) and math.isnan(v) for v in m.values())
@@ -380,13 +396,13 @@ def test_batch_metrics_equal_a_loop():
     refs = [Reference(np.full(3, 1e-4), (F1, F2), np.full((3, 2), a)) for a in (1e-4, 4e-4, 1e-3)]
     got = batch_metrics(
         stack["t"], stack["q"], stack["q_dot"], stack["v_act"], stack["w_patch"], stack["q_hat"],
-        omega=np.stack([OMEGA] * 3), probe_shapes=PROBE, motion_end_s=T_STOP, reference=refs,
+        omega=np.stack([OMEGA] * 3), shapes=PROBE, motion_end_s=T_STOP, reference=refs,
     )  # fmt: skip
     assert got == [metrics(r, ref) for r, ref in zip(runs, refs, strict=True)]
     assert got[1]["diverged"] and not got[0]["diverged"]
     shared = batch_metrics(
         T, stack["q"], stack["q_dot"], stack["v_act"], stack["w_patch"], None,
-        omega=OMEGA, probe_shapes=PROBE, motion_end_s=[T_STOP] * 3, reference=REF,
+        omega=OMEGA, shapes=PROBE, motion_end_s=[T_STOP] * 3, reference=REF,
     )  # fmt: skip
     assert shared[2] == metrics(dict(runs[2], q_hat=None))
 
@@ -425,3 +441,252 @@ def test_summarize_against_numpy():
     assert s["control_energy"] == pytest.approx(
         np.mean([9 * k**2 * (T[-1] - T[0]) for k in (1, 2, 4)])
     )
+
+
+# --------------------------------------------------------------------------------------
+# Where deflection is read (MODEL.md §7): the tip, w(L)
+# --------------------------------------------------------------------------------------
+
+
+def test_tip_metrics_read_w_at_L_by_hand(constants, params):
+    """With the plant's `tip_shapes`, the deflection metrics are those of w(L) =
+    Σ_j Y_j(L) q_j, Y_j of eq. (2) written out here; with `probe_shapes` they read 3L/4
+    (the paper's figures), which mode 1 barely moves (its node is at 0.736 L)."""
+    link = params.link
+    r = constants.omega.shape[1]
+    shapes_by_hand = mode_shape(pinned_free_roots(r), [link.length, 0.75 * link.length],
+                                link.mass, link.length)  # fmt: skip
+    tip = np.asarray(constants.tip_shapes)
+    np.testing.assert_allclose(tip, np.broadcast_to(shapes_by_hand[0], (3, r)), rtol=1e-10)
+    rng = np.random.default_rng(3)
+    amp = np.array([1e-5, 3e-6, 1e-6, 3e-7, 1e-7])[:r]  # mode-1-dominated, as the plant
+    freqs = np.array([92.5, 241.3, 503.0, 860.0, 1316.0])[:r]
+    decay = np.where(MOTION, 1.0, np.exp(-20.0 * (T - T_STOP)))
+    q = np.stack(
+        [amp * np.sin(2 * np.pi * freqs * T[:, None] + rng.uniform(0, 6, r)) * decay[:, None]
+         for _ in range(3)], axis=1,
+    )  # (N, 3, r)  # fmt: skip
+    w_tip = np.einsum("nlr,r->nl", q, shapes_by_hand[0])
+    peak_ref = np.abs(w_tip[~MOTION]).max(axis=0) * 2  # a reference with twice the peak
+    ref = Reference(residual_peak_m=peak_ref, frequencies_hz=(F1, F2))
+    arrays = dict(t=T, q=q, q_dot=np.gradient(q, DT, axis=0), v_act=np.zeros((N, 3, 3)),
+                  w_patch=np.zeros((N, 3, 3)), q_hat=None)  # fmt: skip
+    m = rollout_metrics(
+        T, q, arrays["q_dot"], arrays["v_act"], arrays["w_patch"], None,
+        omega=np.asarray(constants.omega), shapes=tip, motion_end_s=T_STOP, reference=ref,
+    )  # fmt: skip
+    for i in range(3):
+        w = w_tip[:, i]
+        assert m[f"rms_motion_mm.link{i + 1}"] == pytest.approx(
+            1e3 * np.sqrt(np.mean(w[MOTION] ** 2)), rel=1e-12
+        )
+        assert m[f"rms_residual_mm.link{i + 1}"] == pytest.approx(
+            1e3 * np.sqrt(np.mean(w[~MOTION] ** 2)), rel=1e-12
+        )
+        assert m[f"peak_residual_mm.link{i + 1}"] == pytest.approx(
+            1e3 * np.abs(w[~MOTION]).max(), rel=1e-12
+        )
+        above = np.flatnonzero(np.abs(w[~MOTION]) > 0.05 * peak_ref[i])
+        assert m[f"settling_s.link{i + 1}"] == pytest.approx(T[~MOTION][above[-1]] - T_STOP)
+    # The same run read at 3L/4: the paper's probe, a different (smaller) number.
+    at_probe = rollout_metrics(
+        T, q, arrays["q_dot"], arrays["v_act"], arrays["w_patch"], None,
+        omega=np.asarray(constants.omega), shapes=np.asarray(constants.probe_shapes),
+        motion_end_s=T_STOP, reference=ref,
+    )  # fmt: skip
+    w_probe = np.einsum("nlr,r->nl", q, shapes_by_hand[1])
+    assert at_probe["rms_motion_mm.link1"] == pytest.approx(
+        1e3 * np.sqrt(np.mean(w_probe[MOTION, 0] ** 2)), rel=1e-10
+    )
+    assert at_probe["rms_motion_mm"] < 0.5 * m["rms_motion_mm"]
+
+
+def test_shapes_keyword_and_its_old_name():
+    """`probe_shapes=` is the old name of `shapes=`: the same numbers; both or neither
+    is refused."""
+    arrays = run(1e-4 * np.tile(tone(10.0)[:, None], 3))
+    args = [arrays[k] for k in ("t", "q", "q_dot", "v_act", "w_patch", "q_hat")]
+    kwargs = dict(omega=OMEGA, motion_end_s=T_STOP, reference=REF)
+    new = rollout_metrics(*args, shapes=PROBE, **kwargs)
+    assert rollout_metrics(*args, probe_shapes=PROBE, **kwargs) == new
+    for wrong in ({}, {"shapes": PROBE, "probe_shapes": PROBE}):
+        with pytest.raises(TypeError, match="shapes="):
+            rollout_metrics(*args, **wrong, **kwargs)
+    ref = reference_from_uncontrolled(T, arrays["q"], None, probe_shapes=PROBE,
+                                      motion_end_s=T_STOP, frequencies_hz=(F1, F2))  # fmt: skip
+    np.testing.assert_allclose(ref.residual_peak_m, 1e-4 * np.abs(tone(10.0)[~MOTION]).max())
+
+
+# --------------------------------------------------------------------------------------
+# Losses and the score
+# --------------------------------------------------------------------------------------
+
+
+def period_costs(seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0.0, 1e-3, N), rng.uniform(0.0, 1e-4, N)
+
+
+def test_loss_keys_of_constructed_period_costs():
+    """loss_vib = Σ vibration costs; loss_motion / loss_residual the periods starting
+    before / at or after the stop (or as `residual` says); loss = loss_vib + Σ voltage."""
+    vib, volt = period_costs()
+    got = loss_metrics(PeriodCosts(vib, volt), T, T_STOP)
+    assert got["loss_vib"] == pytest.approx(math.fsum(vib), rel=1e-13)
+    assert got["loss_motion"] == pytest.approx(math.fsum(vib[:400]), rel=1e-13)
+    assert got["loss_residual"] == pytest.approx(math.fsum(vib[400:]), rel=1e-13)
+    assert got["loss"] == pytest.approx(math.fsum(vib) + math.fsum(volt), rel=1e-13)
+    assert got["loss_motion"] + got["loss_residual"] == pytest.approx(got["loss_vib"], rel=1e-13)
+    # The kernel's own phase (e.g. a stop between samples: the straddling period is motion).
+    residual = T >= T_STOP + 0.5 * DT
+    split = loss_metrics(PeriodCosts(vib, None, residual), T, T_STOP)
+    assert split["loss"] is None
+    assert split["loss_residual"] == pytest.approx(math.fsum(vib[401:]), rel=1e-13)
+    with pytest.raises(ValueError, match="period costs"):
+        loss_metrics(PeriodCosts(vib[:-1]), T, T_STOP)
+    with pytest.raises(ValueError, match="bool"):
+        PeriodCosts(vib, None, residual.astype(float))
+
+
+def test_score_and_losses_in_rollout_metrics():
+    """score = loss_vib / the reference's; exactly 1 for the reference run itself; None
+    without costs or without the reference's loss_vib; no per-link loss keys."""
+    vib, volt = period_costs()
+    arrays = run(1e-4 * np.tile(tone(10.0)[:, None], 3))
+    ref = reference_from_uncontrolled(
+        T, arrays["q"], None, shapes=PROBE, motion_end_s=T_STOP, frequencies_hz=(F1, F2),
+        costs=PeriodCosts(vib, np.zeros(N)),
+    )  # fmt: skip
+    assert ref.loss_vib == loss_metrics(PeriodCosts(vib), T, T_STOP)["loss_vib"]
+    itself = metrics(arrays, ref, costs=PeriodCosts(vib, np.zeros(N)))
+    assert itself["score"] == 1.0 and itself["loss"] == itself["loss_vib"]
+    half = metrics(arrays, ref, costs=PeriodCosts(0.5 * vib, volt))
+    assert half["score"] == pytest.approx(0.5, rel=1e-13)
+    assert half["loss"] == pytest.approx(0.5 * math.fsum(vib) + math.fsum(volt), rel=1e-13)
+    assert metrics(arrays, REF, costs=PeriodCosts(vib))["score"] is None  # REF: no loss_vib
+    plain = metrics(arrays)
+    assert all(plain[k] is None for k in (*LOSS_KEYS, "score"))
+    assert not any(k.startswith(("loss", "score")) and ".link" in k for k in metric_keys())
+    assert TABLE_KEYS == ("loss", *METRIC_KEYS) and "loss" not in METRIC_KEYS
+    with pytest.raises(ValueError, match="loss_vib"):
+        Reference(np.full(3, 1e-4), (F1, F2), loss_vib=0.0)
+
+
+def test_quasi_static_share_of_constructed_records():
+    """qs_share = sqrt(Σ w_qs²) / sqrt(Σ w²) over the motion samples: a quasi-static
+    part a·w gives a (per link, and pooled over the links weighted by their w²)."""
+    a = np.array([0.9, 0.5, 0.1])
+    w = np.where(MOTION[:, None], [1e-4, 2e-4, 3e-4] * tone(10.0)[:, None], 7.0)
+    q = (w / C)[..., None]  # (N, 3, 1); the residual's 7 m is ignored
+    got = quasi_static_share(T, q, a[:, None] * q, PROBE, T_STOP)
+    for i in range(3):
+        assert got[f"qs_share.link{i + 1}"] == pytest.approx(a[i], rel=1e-12)
+    pooled = math.sqrt(np.sum(a**2 * np.array([1, 4, 9])) / 14)
+    assert got["qs_share"] == pytest.approx(pooled, rel=1e-12)
+    assert NO_CONTROL_KEYS == ("qs_share",)
+    with pytest.raises(ValueError, match="non-zero deflection"):
+        quasi_static_share(T, 0 * q, q, PROBE, T_STOP)
+
+
+def test_bound_fraction_pooled_budget_and_bootstrap():
+    assert bound_fraction(0.6, 0.2, 1.0) == pytest.approx(0.5)
+    assert bound_fraction(1.0, 1.0, 0.0) == 0.0  # zero voltage: 0 by convention
+    assert bound_fraction(1.0 + 1e-12, 1.0, 0.0) == 0.0
+    with pytest.raises(ValueError, match="headroom"):
+        bound_fraction(0.9, 1.0, 0.5)
+    assert pooled_v_rms([3.0, 4.0]) == pytest.approx(math.sqrt(12.5))
+    assert pooled_v_rms([0.0, 0.0]) == 0.0
+    # Percentile bootstrap of the mean: seeded, reproducible, contains the mean.
+    values = np.random.default_rng(4).uniform(0.6, 1.0, 12)
+    low, high = bootstrap_interval(values, seed=7)
+    assert (low, high) == bootstrap_interval(values, seed=7)
+    assert (low, high) != bootstrap_interval(values, seed=8)
+    assert low < values.mean() < high
+    spread = values.std() / math.sqrt(values.size)  # about ±1.96 standard errors
+    assert 2.5 * spread < high - low < 5.5 * spread
+    # Closed forms: one member gives [x, x]; two give [a, b] (resampled means a, (a+b)/2,
+    # b with probabilities 1/4, 1/2, 1/4: the 2.5 % and 97.5 % quantiles are a and b).
+    assert bootstrap_interval([0.7]) == (0.7, 0.7)
+    assert bootstrap_interval([0.2, 0.8]) == pytest.approx((0.2, 0.8))
+
+
+# --------------------------------------------------------------------------------------
+# Divergence: the saturated limit cycle
+# --------------------------------------------------------------------------------------
+
+V_SAT = 150.0
+N_RESIDUAL = int((~MOTION).sum())  # 600
+
+
+def pinned(count, level=V_SAT, start=400, link=1, patch=2):
+    """v_act with one patch at `level` for `count` samples from `start`, 20 V elsewhere."""
+    v = np.full((N, 3, 3), 20.0)
+    v[start : start + count, link, patch] = level
+    return v
+
+
+def test_limit_cycle_on_a_constructed_saturated_record():
+    """A patch at ±V_sat on more than 10 % of the residual samples (60 of 600) is a
+    saturated limit cycle, flagged at the sample where its count passes 60; 60 samples,
+    saturation during the motion, or 149.9 V are not; V_sat (1 − 1e−13) counts."""
+    arrays = run(1e-4 * np.tile(tone(F1)[:, None], 3))
+    assert N_RESIDUAL == 600
+    v = pinned(61)  # patch (1, 2): its 61st pinned sample is 460
+    # Another patch, at −V_sat every other sample from 420: its 61st is 541, later.
+    v[420:, 0, 0] = np.where(np.arange(N - 420) % 2, -V_SAT, 20.0)
+    assert find_limit_cycle(T, pinned(61), V_SAT, T_STOP) == pytest.approx(T[460])
+    assert find_limit_cycle(T, pinned(60), V_SAT, T_STOP) is None
+    assert find_limit_cycle(T, pinned(300, start=0), V_SAT, T_STOP) is None  # 0 residual
+    assert find_limit_cycle(T, pinned(100, level=149.9), V_SAT, T_STOP) is None
+    assert find_limit_cycle(T, pinned(61, level=-V_SAT * (1 - 1e-13)), V_SAT, T_STOP) is not None
+    assert find_limit_cycle(T, v, V_SAT, T_STOP) == pytest.approx(T[460])  # the earlier
+    v[:, 1, 2] = 20.0
+    assert find_limit_cycle(T, v, V_SAT, T_STOP) == pytest.approx(T[541])
+    v = pinned(61)
+    m = metrics(dict(arrays, v_act=v), v_saturation=V_SAT)
+    assert m["diverged"] is True and m["diverged_reason"] == DIVERGENCE_REASONS[2]
+    assert m["diverged_at_s"] == pytest.approx(T[460])
+    assert all(m[k] is None for k in metric_keys())
+    fine = metrics(dict(arrays, v_act=pinned(60)), v_saturation=V_SAT)
+    assert fine["diverged"] is False and fine["diverged_reason"] is None
+    assert fine["v_peak"] == V_SAT
+    unchecked = metrics(dict(arrays, v_act=v))  # no v_saturation: no check, no reason key
+    assert unchecked["diverged"] is False and "diverged_reason" not in unchecked
+
+
+def test_divergence_reasons_and_the_earlier_one():
+    arrays = run(1e-4 * np.tile(tone(F1)[:, None], 3))
+    w_patch = arrays["w_patch"].copy()
+    w_patch[700, 0, 1] = 6e-3
+    args = dict(v_act=pinned(61), v_saturation=V_SAT, motion_end_s=T_STOP)
+    assert divergence(T, w_patch, arrays["q"], **args) == (
+        pytest.approx(T[460]), DIVERGENCE_REASONS[2],
+    )  # fmt: skip
+    w_patch[430, 0, 1] = 6e-3
+    assert divergence(T, w_patch, arrays["q"], **args) == (
+        pytest.approx(T[430]), DIVERGENCE_REASONS[1],
+    )  # fmt: skip
+    q = arrays["q"].copy()
+    q[10, 2, 0] = np.nan
+    assert divergence(T, w_patch, q, **args) == (pytest.approx(T[10]), DIVERGENCE_REASONS[0])
+    assert find_divergence(T, w_patch, q) == pytest.approx(T[10])
+    with pytest.raises(ValueError, match="limit-cycle"):
+        divergence(T, w_patch, q, v_saturation=V_SAT)
+
+
+def test_summarize_adds_the_interval_the_pooled_budget_and_settled_share():
+    runs = [
+        {"diverged": False, "diverged_at_s": None, "diverged_reason": None,
+         "score": s, "v_rms": v, "settling_s": st}
+        for s, v, st in ((0.5, 1.0, 0.1), (0.7, 2.0, math.inf), (0.9, 2.0, 0.3))
+    ] + [{"diverged": True, "diverged_at_s": 1.2, "diverged_reason": DIVERGENCE_REASONS[2],
+          "score": None, "v_rms": None, "settling_s": None}]  # fmt: skip
+    s = summarize(runs, seed=3)
+    assert s["n_runs"] == 4 and s["n_diverged"] == 1 and "diverged_reason" not in s
+    assert s["score"] == pytest.approx(0.7)
+    assert (s["score.ci_low"], s["score.ci_high"]) == bootstrap_interval([0.5, 0.7, 0.9], seed=3)
+    assert s["score.ci_low"] <= s["score"] <= s["score.ci_high"]
+    assert summarize(runs, seed=3) == s
+    assert s["v_rms.pooled"] == pytest.approx(math.sqrt(3.0))
+    assert s["settling_s"] == math.inf and s["settling_s.median"] == 0.3
+    assert s["settling_s.settled"] == pytest.approx(2 / 3)

@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexjax.objective import ObjectiveWeights, cost_rate
-from tests.flexjax._reference import mode_shape, pinned_free_roots
+import flexjax as fj
+from flexjax.objective import ObjectiveWeights, cost_rate, voltage_rate
+from tests.flexjax._reference import mode_shape, pinned_free_roots, rollout_jit
 
 M = 3  # patches per link
 R = 5  # simulated modes
@@ -152,6 +153,69 @@ def test_vibration_only_drops_effort_and_saturation(constants):
         float(rate(weights, constants, q=q)) - float(rate(weights, constants)),
         rtol=1e-13,
     )
+
+
+def test_voltage_rate_is_the_voltage_part_of_cost_rate(constants):
+    """`voltage_rate` by hand (effort on V_a, saturation penalty on V_cmd beyond V_sat),
+    and cost_rate = its vibration-only rate + voltage_rate, whatever the state."""
+    weights = ObjectiveWeights(effort=0.3, saturation=2.0, voltage_ref_v=10.0)
+    v_sat = float(constants.v_saturation)
+    v_cmd = np.array([[5.0, -200.0, 0.0], [160.0, 0.0, -1.0], [0.0, 30.0, 150.0]])
+    v_act = np.clip(v_cmd, -v_sat, v_sat)
+    by_hand = 0.3 * np.mean((v_act / 10.0) ** 2) + 2.0 * np.mean(
+        (np.maximum(np.abs(v_cmd) - v_sat, 0.0) / 10.0) ** 2
+    )
+    got = float(voltage_rate(weights, constants.v_saturation, jnp.asarray(v_cmd), v_act))
+    np.testing.assert_allclose(got, by_hand, rtol=1e-13)
+    q = np.full((3, R), 2e-6)
+    full = float(rate(weights, constants, q=q, v_cmd=v_cmd, since_stop=0.03))
+    vib = float(rate(weights.vibration_only(), constants, q=q, v_cmd=v_cmd, since_stop=0.03))
+    np.testing.assert_allclose(full, vib + got, rtol=1e-13)
+    # A lower limit (the harness's equal-voltage rows lower V_sat): more penalty.
+    lower = float(voltage_rate(weights, 100.0, jnp.asarray(v_cmd), np.clip(v_cmd, -100, 100)))
+    assert lower > got
+
+
+def sine_voltages(amplitude, state, measurement):
+    """Nine phase-shifted 40 Hz sines of `amplitude` V: beyond ±V_sat part of the time."""
+    phase = 2 * jnp.pi * 40.0 * measurement.t + jnp.arange(9.0).reshape(3, 3)
+    return amplitude * jnp.sin(phase), state
+
+
+def _voltages_and_cost(constants, sample):
+    return sample.v_cmd, sample.v_act, sample.cost
+
+
+def test_full_loss_is_the_vibration_loss_plus_the_voltage_terms():
+    """A kernel run with the full weights against one with `vibration_only()` plus
+    voltage_rate × T_c of each period's held voltages (1 ms periods of 10 plant steps,
+    saturating sines, the paper circle's start and stop): equal per period and in sum to
+    round-off — what the harness does to obtain `loss` beside `loss_vib`."""
+    params = fj.PlantParams.timed(5, 1e-4, 1e-3, 150.0)
+    constants = fj.model_constants(params)
+    trajectory = fj.PaperCircle(n_rev=1, rest=0.05)
+    motion = fj.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
+    drive = fj.rigid_drive(motion, constants)
+    weights = ObjectiveWeights(effort=0.2, saturation=3.0)
+    amplitude = jnp.asarray(180.0)
+    full = rollout_jit(
+        constants, drive, sine_voltages, amplitude, record=_voltages_and_cost, weights=weights
+    ).recorded
+    vib = rollout_jit(
+        constants, drive, sine_voltages, amplitude, record=_voltages_and_cost,
+        weights=weights.vibration_only(),
+    ).recorded  # fmt: skip
+    v_cmd, v_act, cost = (np.asarray(x) for x in full)
+    np.testing.assert_array_equal(np.asarray(vib[1]), v_act)  # the same run
+    per_period = jax.vmap(lambda c, a: voltage_rate(weights, constants.v_saturation, c, a))(
+        jnp.asarray(v_cmd), jnp.asarray(v_act)
+    )
+    voltage = np.asarray(per_period) * params.control_period
+    assert np.abs(v_cmd).max() > 170 and np.abs(v_act).max() == 150.0  # the penalty acts
+    cost_vib = np.asarray(vib[2])
+    assert voltage.sum() > 0.02 * cost_vib.sum() > 0  # both parts weigh
+    np.testing.assert_allclose(cost_vib + voltage, cost, rtol=1e-12, atol=0)
+    assert cost_vib.sum() + voltage.sum() == pytest.approx(cost.sum(), rel=1e-13)
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,6 @@
-"""The evaluation harness: one test for every controller, both paths agree."""
+"""The evaluation harness: one test for every controller, both paths agree, and
+MODEL.md §7's metrics (tip deflection, losses, score, qs_share, the limit cycle) against
+direct flexjax rollouts and closed forms."""
 
 from __future__ import annotations
 
@@ -19,31 +21,45 @@ import flexjax as fj
 from envs.functional import EnvConfig, episode_key
 from envs.types import SENSOR_SCALE_V
 from flexjax.control import modal_feedback, no_control
+from flexjax.control.emc import imsc_gains
 from flexjax.loop import SensorNoise
-from flexjax.metrics import probe_deflection
+from flexjax.metrics import DIVERGENCE_REASONS, NO_CONTROL_KEYS, bootstrap_interval, metric_keys
 from flexjax.plant import sensor_voltages
 from flexjax.randomize import DRAWN_LEAVES, PlantSpread
 from flexjax.trajectories import PaperCircle, check_disjoint, trajectory_hash
+from tests.flexjax._reference import (
+    circle_joint_motion,
+    layout,
+    measured_omega,
+    modal_integrals_closed_form,
+    mode_shape,
+    pinned_free_roots,
+)
+from train import benchmark, rl, tune
 from train import harness as H
-from train import rl, tune
 from train.benchmark import TUNING_SEED, classical_candidates
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = dict(n_random_smooth=1, n_point_to_point=1, n_perturbed=1)
+QUIET = dict(SMALL, sensor_noise=0.0)  # noise-free (MODEL.md §7's default is 5 mV)
 SIGMA = 5e-3  # MODEL.md §7's default sensor noise for comparisons, V
+LOW_LAMBDA = 1e-5  # IMSC's weighting that limit-cycles at the rail (MODEL.md §7)
 # MODEL.md §5's plant spread (relative half-widths), per drawn leaf.
 SPREAD = {"omega": 0.05, "zeta": 0.20, "sensor_gain": 0.10, "actuator_gain": 0.10}
 
 
 @pytest.fixture(scope="module")
 def suite():
-    return H.make_suite(H.HarnessConfig(**SMALL))
+    """Noise-free members."""
+    return H.make_suite(H.HarnessConfig(**QUIET))
 
 
 @pytest.fixture(scope="module")
 def noisy():
-    """The same members, read with MODEL.md §7's sensor noise σ = 5 mV."""
-    return H.make_suite(H.HarnessConfig(**SMALL, sensor_noise=SIGMA))
+    """The same members, read with the default sensor noise: MODEL.md §7's σ = 5 mV."""
+    config = H.HarnessConfig(**SMALL)
+    assert config.sensor_noise == SIGMA
+    return H.make_suite(config)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +67,27 @@ def classical(suite):
     return classical_candidates(suite)
 
 
+def _imsc_low_lambda(suite) -> H.Classical:
+    c = suite.nominal
+    r_ctrl = suite.config.controlled_modes(c)
+    gains = imsc_gains(c, r_ctrl, LOW_LAMBDA, "estimated", suite.config.velocity_cutoff_hz())
+    return H.Classical(modal_feedback, gains, gains.init_state())
+
+
+@pytest.fixture(scope="module")
+def evaluation(suite, classical):
+    """none, paper EMC and IMSC at λ = 1e−5 on every set (noise-free), records kept."""
+    candidates = {"paper_emc": classical["paper_emc"], "imsc_low": _imsc_low_lambda(suite)}
+    return H.evaluate(suite, candidates, keep_records=True)
+
+
 def _numbers(run: dict) -> dict[str, float]:
-    return {k: v for k, v in run.items() if isinstance(v, float)}
+    """The float metrics of a run, without the keys that only no control carries."""
+    return {
+        k: v
+        for k, v in run.items()
+        if isinstance(v, float) and k.split(".")[0] not in NO_CONTROL_KEYS
+    }
 
 
 def _worst_relative_difference(evaluation: H.Evaluation, a: str, b: str) -> float:
@@ -75,9 +110,17 @@ def _worst_relative_difference(evaluation: H.Evaluation, a: str, b: str) -> floa
 
 def test_zero_policy_through_the_env_scores_as_no_control(suite):
     """A policy of zeros, stepped through envs.functional, and "none" on rollout_batch:
-    every metric and the loss agree to round-off on every set (perturbed plants too)."""
+    every metric and the loss agree to round-off on every set (perturbed plants too). The
+    score of no control is exactly 1 (its loss_vib over itself), the zero policy's is 1 to
+    round-off."""
     evaluation = H.evaluate(suite, {"zero": H.zero_policy()})
     assert _worst_relative_difference(evaluation, "none", "zero") <= 1e-9
+    for name in evaluation.runs["none"]:
+        for none, zero in zip(evaluation.runs["none"][name], evaluation.runs["zero"][name],
+                              strict=True):  # fmt: skip
+            assert none["score"] == 1.0 and none["loss"] == none["loss_vib"]
+            assert zero["score"] == pytest.approx(1.0, rel=0, abs=1e-10)
+            assert "qs_share" in none and "qs_share" not in zero
 
 
 def test_zero_policy_scores_as_no_control_with_sensor_noise(noisy):
@@ -156,10 +199,10 @@ def test_both_paths_draw_the_same_sensor_noise(noisy):
 def test_identical_seeds_give_identical_numbers_and_members(suite, classical):
     candidates = {"paper_emc": classical["paper_emc"], "zero": H.zero_policy()}
     first = H.evaluate(suite, candidates)
-    again = H.evaluate(H.make_suite(H.HarnessConfig(**SMALL)), candidates)
+    again = H.evaluate(H.make_suite(H.HarnessConfig(**QUIET)), candidates)
     assert first.runs == again.runs
     assert first.member_ids == again.member_ids
-    other = H.make_suite(H.HarnessConfig(**SMALL, seed=10))
+    other = H.make_suite(H.HarnessConfig(**QUIET, seed=10))
     ids = {s.name: s.member_ids() for s in other.sets}
     assert ids["random_smooth"] != first.member_ids["random_smooth"]
     assert ids["perturbed"] != first.member_ids["perturbed"]
@@ -227,7 +270,10 @@ def test_classical_records_equal_a_single_flexjax_rollout(which, suite, noisy):
     """The batched path is flexjax.rollout member by member: q, the applied voltages and
     the period costs of the random smooth member (nominal plant) and of the perturbed
     member (its own plant and forcing); with noise, the rollout draws SensorNoise(σ,
-    episode key of the member's reset key)."""
+    episode key of the member's reset key). The records' full period cost (the kernel's
+    vibration part plus the voltage terms from the recorded voltages) is the cost of a
+    rollout with the full weights; the vibration part that of one with
+    `vibration_only()`."""
     suite = {"quiet": suite, "noisy": noisy}[which]
     candidate = classical_candidates(suite)["paper_emc"]
     p = suite.params
@@ -249,25 +295,179 @@ def test_classical_records_equal_a_single_flexjax_rollout(which, suite, noisy):
         np.testing.assert_allclose(records.q[0], q, rtol=1e-10, atol=1e-20)
         np.testing.assert_allclose(records.v_act[0], v_act, rtol=1e-10, atol=1e-16)
         np.testing.assert_allclose(records.cost[0], cost, rtol=1e-10, atol=0)
-        assert np.all(records.cost[0] > 0)
+        assert np.all(records.cost[0] > 0) and records.cost_voltage[0, 1:].min() > 0
+        if name == "perturbed":
+            vib = run(
+                plant, drive, modal_feedback, candidate.params, candidate.state,
+                record=_record, weights=fj.ObjectiveWeights().vibration_only(), noise=noise,
+            ).recorded[2]  # fmt: skip
+            np.testing.assert_allclose(records.cost_vib[0], vib, rtol=1e-10, atol=0)
+
+
+def _tip_shapes(suite) -> np.ndarray:
+    """Y_j(L) (r,) of eq. (2), written out independently of the library."""
+    link = suite.params.link
+    r = suite.nominal.omega.shape[1]
+    return mode_shape(pinned_free_roots(r), [link.length], link.mass, link.length)[0]
 
 
 def test_metrics_follow_their_definitions(suite):
-    """RMS deflection and control energy of set_metrics recomputed from the records."""
-    records = H.run_classical(suite, "paper_circle", classical_candidates(suite)["imsc"])
+    """Tip deflection, control energy and the losses of set_metrics recomputed from
+    direct flexjax rollouts of the paper circle (IMSC, no control): w(L) = Σ Y_j(L) q_j
+    with Y_j by hand; `loss` = Σ the period costs of a rollout with the full weights and
+    `loss_vib` of one with `vibration_only()`; loss_motion + loss_residual = loss_vib,
+    split at the stop; score = loss_vib / no control's."""
+    imsc = classical_candidates(suite)["imsc"]
+    records = H.run_classical(suite, "paper_circle", imsc)
     reference = H.run_classical(suite, "paper_circle", H.Classical(no_control))
     m = H.set_metrics(suite, "paper_circle", records, reference)[0]
+    unc = H.set_metrics(suite, "paper_circle", reference)[0]
     T = suite.params.control_period
     t = np.arange(records.q.shape[1]) * T
-    w = probe_deflection(records.q[0], np.asarray(suite.nominal.probe_shapes))
-    residual = t >= float(suite.set("paper_circle").motion_end_s[0])
+    stop = float(suite.set("paper_circle").motion_end_s[0])
+    residual = t >= stop
+    w = np.einsum("nlr,r->nl", records.q[0], _tip_shapes(suite))
     expected = 1e3 * np.sqrt(np.mean(w[residual] ** 2, axis=0)).mean()
-    assert m["rms_residual_mm"] == pytest.approx(expected, rel=1e-12)
-    energy = np.sum(records.v_act[0, :-1] ** 2) * T
+    assert m["rms_residual_mm"] == pytest.approx(expected, rel=1e-10)
+    assert m["rms_motion_mm"] == pytest.approx(
+        1e3 * np.sqrt(np.mean(w[~residual] ** 2, axis=0)).mean(), rel=1e-10
+    )
+    w_unc = np.einsum("nlr,r->nl", reference.q[0], _tip_shapes(suite))
+    assert m["peak_residual_mm"] == pytest.approx(1e3 * np.abs(w[residual]).max(), rel=1e-10)
+    threshold = 0.05 * np.abs(w_unc[residual]).max(axis=0)
+    last = max(np.flatnonzero((np.abs(w[residual]) > threshold).any(axis=1)))
+    assert m["settling_s"] == pytest.approx(t[residual][last] - stop, abs=1e-9)
+    # Every record row is a whole period's held voltage, the last one too (the bound's
+    # budget): ∫V² dt = Σ_n V_n² T, and v_rms the RMS over all rows and patches.
+    energy = np.sum(records.v_act[0] ** 2) * T
     assert m["control_energy"] == pytest.approx(energy, rel=1e-12)
+    assert m["v_rms"] == pytest.approx(np.sqrt(np.mean(records.v_act[0] ** 2)), rel=1e-12)
     assert m["reduction_mode1_pct"] > 5  # IMSC damps mode 1 of the uncontrolled peak
-    unc = H.set_metrics(suite, "paper_circle", reference)[0]
     assert unc["reduction_mode1_pct"] == 0 and unc["v_peak"] == 0
+
+    p = suite.params
+    plant = suite.nominal
+    drive = fj.rigid_drive(fj.sample_motion(PaperCircle(), p.geometry, p.dt, p.substeps), plant)
+    run = jax.jit(fj.rollout, static_argnames=("controller", "record", "weights", "unroll"))
+    weights = suite.config.weights
+    costs = {}
+    for label, (law, params, state) in {
+        "imsc": (modal_feedback, imsc.params, imsc.state),
+        "none": (no_control, None, None),
+    }.items():
+        for kind, w8 in (("full", weights), ("vib", weights.vibration_only())):
+            out = run(plant, drive, law, params, state, record=_record, weights=w8)
+            costs[label, kind] = np.asarray(out.recorded[2])
+    assert m["loss"] == pytest.approx(costs["imsc", "full"].sum(), rel=1e-12)
+    assert m["loss_vib"] == pytest.approx(costs["imsc", "vib"].sum(), rel=1e-12)
+    assert m["loss"] > m["loss_vib"]  # IMSC's voltages cost effort
+    assert m["loss_motion"] == pytest.approx(costs["imsc", "vib"][~residual].sum(), rel=1e-12)
+    assert m["loss_residual"] == pytest.approx(costs["imsc", "vib"][residual].sum(), rel=1e-12)
+    assert m["loss_motion"] + m["loss_residual"] == pytest.approx(m["loss_vib"], rel=1e-13)
+    assert unc["loss"] == pytest.approx(costs["none", "full"].sum(), rel=1e-12)
+    assert unc["score"] == 1.0
+    assert m["score"] == pytest.approx(m["loss_vib"] / unc["loss_vib"], rel=1e-14)
+    assert m["score"] == pytest.approx(costs["imsc", "vib"].sum() / costs["none", "vib"].sum())
+    assert 0.5 < m["score"] < 0.9
+
+
+def test_every_benchmark_stop_falls_on_a_control_sample():
+    """The losses split at the stop by the kernel's phase (since_stop ≥ 0 at a period's
+    first plant step); on the benchmark's members (default sizes) the stop falls on a
+    control sample, so no period straddles it and the split agrees with t_n ≥ stop."""
+    suite = H.make_suite(H.HarnessConfig(n_random_smooth=2, n_point_to_point=2, n_perturbed=2))
+    k = suite.params.substeps
+    for s in suite.sets:
+        since = np.asarray(suite.drives[s.name].since_stop).reshape(s.size, s.n_samples, k)
+        assert np.all((since >= 0).all(axis=2) == (since >= 0).any(axis=2)), s.name
+        t = np.arange(s.n_samples) * suite.params.control_period
+        by_grid = t[None, :] >= s.motion_end_s[:, None]
+        np.testing.assert_array_equal(H._residual_periods(suite, s), by_grid)
+        samples = s.motion_end_s / suite.params.control_period
+        np.testing.assert_allclose(samples, np.round(samples), rtol=0, atol=1e-9)
+
+
+def test_qs_share_of_the_circle_and_of_a_slow_move(suite, evaluation):
+    """qs_share (no control only): RMS over the motion of w_qs(L) = Σ Y_j(L) f_j / ω_j²
+    over RMS of w(L). The paper circle's, recomputed from its closed-form joint motion
+    and closed-form modal integrals, is well below 1 (the 1 ms ramp's transients); a
+    0.2 s point-to-point move's is close to 1 (the deflection follows the forcing)."""
+    none = evaluation.runs["none"]
+    assert all("qs_share" not in m for m in evaluation.runs["paper_emc"]["paper_circle"])
+    circle = none["paper_circle"][0]
+    p = suite.params
+    r = suite.nominal.omega.shape[1]
+    theta = pinned_free_roots(r)
+    integrals = modal_integrals_closed_form(theta, p.link.mass, p.link.length)
+    omega = measured_omega(theta)
+    s = suite.set("paper_circle")
+    t = np.arange(s.n_samples) * p.control_period
+    _, _, rho_dd, beta, _, beta_dd = circle_joint_motion(t)
+    _, _, alpha, _ = layout()
+    slider = rho_dd * np.sin(alpha - beta)  # (N, 3)
+    force = -(slider[..., None] * integrals["g0"] + beta_dd[..., None] * integrals["g1"])
+    q_qs = force / integrals["modal_mass"] / omega**2  # (N, 3, r)
+    shapes = _tip_shapes(suite)
+    w_qs = q_qs @ shapes
+    w = evaluation.records["none"]["paper_circle"].q[0] @ shapes
+    motion = t < float(s.motion_end_s[0])
+    share = np.sqrt(np.sum(w_qs[motion] ** 2) / np.sum(w[motion] ** 2))
+    assert circle["qs_share"] == pytest.approx(share, rel=1e-6)
+    per_link = np.sqrt(np.sum(w_qs[motion] ** 2, axis=0) / np.sum(w[motion] ** 2, axis=0))
+    for i in range(3):
+        assert circle[f"qs_share.link{i + 1}"] == pytest.approx(per_link[i], rel=1e-6)
+    assert 0.3 < circle["qs_share"] < 0.6  # 0.44
+    assert none["point_to_point"][0]["qs_share"] > 0.99  # 0.996
+    assert none["random_smooth"][0]["qs_share"] > 0.85  # 0.92
+
+
+def test_imsc_at_low_lambda_is_a_saturated_limit_cycle(suite, evaluation):
+    """IMSC at λ = 1e−5 on the paper circle (1 ms, estimated velocity): its voltage sits
+    at ±150 V on some patch for far more than 10 % of the residual samples, at about
+    70 V RMS, while every patch deflection stays under 5 mm: diverged, as a saturated
+    limit cycle, with every metric None. Paper EMC is flagged nowhere."""
+    run = evaluation.runs["imsc_low"]["paper_circle"][0]
+    assert run["diverged"] is True and run["diverged_reason"] == DIVERGENCE_REASONS[2]
+    assert all(run[k] is None for k in metric_keys())
+    rec = evaluation.records["imsc_low"]["paper_circle"]
+    s = suite.set("paper_circle")
+    t = np.arange(s.n_samples) * suite.params.control_period
+    stop = float(s.motion_end_s[0])
+    residual = t >= stop
+    pinned = np.abs(rec.v_act[0]) >= 150.0 * (1 - 1e-12)
+    assert pinned[residual].mean(axis=0).max() > 0.3
+    assert 60 < np.sqrt(np.mean(rec.v_act[0] ** 2)) < 80  # ≈ 70 V RMS
+    w_patch = np.einsum("nlr,lkr->nlk", rec.q[0], np.asarray(suite.nominal.patch_shapes))
+    assert np.abs(w_patch).max() < 5e-3
+    counts = np.cumsum(pinned[residual].reshape(residual.sum(), -1), axis=0)
+    crossing = np.flatnonzero((counts > 0.1 * residual.sum()).any(axis=1))[0]
+    assert run["diverged_at_s"] == pytest.approx(t[residual][crossing])
+    for name, runs in evaluation.runs["paper_emc"].items():
+        for m in runs:
+            assert m["diverged"] is False and m["diverged_reason"] is None, name
+
+
+def test_set_summary_interval_and_pooled_budget(evaluation):
+    """A set's score: the mean over its members with a seeded 95 % bootstrap interval
+    (the same on every call) that contains it; its budget the pooled v_rms."""
+    sets = ("paper_circle", "random_smooth", "point_to_point", "perturbed")
+    summary = evaluation.summary("paper_emc", sets)
+    runs = [m for name in sets for m in evaluation.runs["paper_emc"][name]]
+    scores = [m["score"] for m in runs]
+    assert summary["score"] == pytest.approx(np.mean(scores))
+    assert (summary["score.ci_low"], summary["score.ci_high"]) == bootstrap_interval(scores)
+    assert summary["score.ci_low"] < summary["score"] < summary["score.ci_high"]
+    assert evaluation.summary("paper_emc", sets) == summary
+    v = np.array([m["v_rms"] for m in runs])
+    assert summary["v_rms.pooled"] == pytest.approx(np.sqrt(np.mean(v**2)))
+    assert evaluation.summary("none", sets)["score.ci_high"] == 1.0
+
+
+def test_default_sensor_noise_is_5_mV_and_0_stays_available():
+    assert H.HarnessConfig().sensor_noise == SIGMA
+    assert benchmark.build_parser().parse_args([]).noise == SIGMA
+    assert benchmark.build_parser().parse_args(["--noise", "0"]).noise == 0.0
+    assert H.HarnessConfig(sensor_noise=0.0).sensor_noise == 0.0
 
 
 def test_voltage_limits_hold_on_both_paths(suite, classical):
@@ -354,7 +554,10 @@ def test_sharded_classical_path_equals_unsharded():
         from train import harness as H
         from train.benchmark import classical_candidates
         assert len(jax.devices()) == 2
-        suite = H.make_suite(H.HarnessConfig(n_random_smooth=0, n_point_to_point=3, n_perturbed=3))
+        config = H.HarnessConfig(
+            n_random_smooth=0, n_point_to_point=3, n_perturbed=3, sensor_noise=0.0
+        )  # noise-free: the tolerances below are the sharding's round-off alone
+        suite = H.make_suite(config)
         emc = classical_candidates(suite)["paper_emc"]
         mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
         for name in ("point_to_point", "perturbed"):  # shared plant; a plant per member

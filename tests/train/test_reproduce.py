@@ -158,3 +158,37 @@ def test_emc_ratios_equal_an_independent_recomputation(output):
                 f"sweep.t_ramp_1ms.emc_ratio.link{i}.mode{j}",
             ):
                 assert rows[key]["ours"] == pytest.approx(ratios[i - 1, j - 1], rel=1e-7), key
+
+
+def test_deflection_rows_read_the_three_quarter_point(output):
+    """The reproduction keeps the paper's probe: its RMS rows are w(3L/4) = Σ Y_j(3L/4) q_j
+    (Y_j of eq. (2) written out) of an independent uncontrolled rollout, not the tip
+    w(L) that MODEL.md §7's metrics read."""
+    from tests.flexjax._reference import mode_shape, pinned_free_roots
+
+    _, payload, rows = output
+    config = payload["config"]
+    params = fj.PlantParams()
+    constants = fj.model_constants(params)
+    trajectory = fj.PaperCircle(
+        n_rev=config["n_rev"], t_ramp=config["t_ramp_s"], rest=config["rest_s"]
+    )
+    scenario = fj.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
+    drive = fj.rigid_drive(scenario, constants)
+    run = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))
+    q = np.asarray(run(constants, drive, no_control).recorded.q)  # (N, 3, r)
+    link = params.link
+    theta = pinned_free_roots(q.shape[-1])
+    probe, tip = mode_shape(theta, [0.75 * link.length, link.length], link.mass, link.length)
+    t = np.asarray(scenario.t_samples)[:-1]
+    motion = t < trajectory.motion_time
+
+    def rms_mm(shapes, phase):
+        return 1e3 * np.sqrt(np.mean((q[phase] @ shapes) ** 2, axis=0)).mean()
+
+    got = rows["sim.rms_motion_mm.uncontrolled"]["ours"]
+    assert got == pytest.approx(rms_mm(probe, motion), rel=1e-9)
+    assert rows["sim.rms_residual_mm.uncontrolled"]["ours"] == pytest.approx(
+        rms_mm(probe, ~motion), rel=1e-9
+    )
+    assert rms_mm(tip, motion) > 1.5 * got  # the tip would read a different number
