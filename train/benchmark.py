@@ -461,6 +461,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the test split's members")
     p.add_argument("--devices", type=int, default=None, help="shard classical rollouts")
     p.add_argument("--no-tune", action="store_true", help="skip tuned EMC")
+    p.add_argument(
+        "--retune", action="store_true", help="tune EMC again instead of reading the artefact"
+    )
+    p.add_argument("--no-fronts", action="store_true", help="skip the bound and the fronts")
     p.add_argument("--no-rl", action="store_true", help="skip the RL agents")
     p.add_argument("--no-plots", action="store_true")
     return p
@@ -473,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={args.devices}"
     # A script may set JAX's configuration; the library never does.
     jax.config.update("jax_enable_x64", True)
+    from train import compare, families, floor, fronts, testset
     from train.harness import HarnessConfig, evaluate, make_suite
 
     start = time.perf_counter()
@@ -487,14 +492,22 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     log("building the test suite ...")
     suite = make_suite(config)
+    frozen = args.seed == 0
+    if frozen:  # the default members are the frozen test set: refuse any drift
+        checked = testset.check(suite)
+        log(f"members match the frozen test set {testset.CURRENT}: {checked}")
     candidates = classical_candidates(suite)
-    tuning = None
+    tuning, tuned_family = None, {}
     if not args.no_tune:
-        start_gains = candidates["paper_emc"].params
-        tuned, tuning = tune_emc(suite, start_gains, "quick" if args.quick else "default", log)
-        candidates["tuned_emc"] = dataclasses.replace(
-            candidates["paper_emc"], params=tuned, state=tuned.init_state()
-        )
+        # The committed artefact holds the default profile's tuned gains; a quick run tunes
+        # with the quick profile. Whatever is tuned is written to --out, never over the
+        # committed file (copy it there to commit a retuning).
+        read = None if args.quick or args.retune else families.tuned_path(testset.CURRENT)
+        tuned_family, tuning = families.tuned_candidates(
+            suite, candidates["paper_emc"], profile="quick" if args.quick else "default",
+            artefact=read, retune=args.retune, write=out / "tuned_emc.json", log=log,
+        )  # fmt: skip
+        candidates["tuned_emc"] = tuned_family[suite.config.weights.effort]
 
     agents = {} if args.no_rl else _agent_dirs(Path(args.agents))
     trained_here = False
@@ -538,6 +551,13 @@ def main(argv: list[str] | None = None) -> int:
     evaluation.runs.update(extra.runs)
     evaluation.records.update(extra.records)
 
+    comparison = None
+    if not args.no_fronts:
+        cache = floor.cache_path(testset.CURRENT) if frozen else out / "bound.json"
+        comparison = compare.run(
+            suite, evaluation, policies, cache, tuned_family, tuning or {}, log=log
+        )
+
     names = list(candidates) + list(matched)
     privileged = {n for n, c in {**candidates, **matched}.items() if c.privileged}
     nominal_sets = tuple(s.name for s in suite.sets if not s.perturbed)
@@ -567,6 +587,13 @@ def main(argv: list[str] | None = None) -> int:
         report += (
             f"| {name} | " + " | ".join(_fmt(per_set[s][name]["loss"]) for s in per_set) + " |\n"
         )
+    set_names = [s.name for s in suite.sets]
+    if comparison is not None:
+        report += "\n" + compare.report_section(comparison, set_names)
+        saver = None if args.no_plots else _save_figure
+        written = compare.write_outputs(out, comparison, set_names, _atomic_write, saver)
+        if not args.no_plots:
+            report += f"\n![fronts]({written[-1].name})\n"
     plots = []
     if not args.no_plots:
         best_rl = min(rl_names, key=lambda n: table[n]["loss"] or math.inf) if rl_names else None
@@ -585,6 +612,9 @@ def main(argv: list[str] | None = None) -> int:
         "per_set": per_set,
         "vmatch_v": {name: v.tolist() for name, v in vmatch.items()},
         "tuning": tuning,
+        "fronts": None if comparison is None else fronts.csv_rows(comparison.sweeps),
+        "qs_share": None if comparison is None else comparison.qs_share,
+        "runs_checked_against_the_floor": None if comparison is None else comparison.checked_runs,
         "distinct_trajectories": unseen,
         "agents": rl_meta,
         "agents_trained_here": trained_here,

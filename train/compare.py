@@ -1,0 +1,239 @@
+"""The benchmark's comparison across budgets: the bound, the families' fronts, the
+outputs `fronts.csv` and `fronts.png`, and the report's section on them.
+
+`run(...)` solves (or reads) every set's bound (`train.floor`), sweeps each family
+(`train.families`, `train.fronts.sweep`) with the harness against the evaluation's own
+uncontrolled runs, checks that no run of any candidate scores below its member's floor
+(MODEL.md §7: a strong physics check, so a violation raises), and returns what the
+report and the files need.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import math
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from train import families, floor, fronts
+
+__all__ = ["Comparison", "check_above_floor", "run", "report_section", "write_outputs"]
+
+FLOOR_TOLERANCE = 1e-9  # relative to loss_vib of no control: round-off of the two sums
+
+
+@dataclasses.dataclass
+class Comparison:
+    sweeps: list[fronts.Sweep]
+    bounds: dict[str, tuple[Any, list[Any], np.ndarray]]  # set → (SetFloor, fronts, L0)
+    qs_share: dict[str, float]  # set → mean qs_share of its members
+    tuning: dict[str, Any]
+    checked_runs: int  # runs checked against their member's floor
+
+
+def check_above_floor(
+    runs: Mapping[str, Sequence[Mapping[str, Any]]],
+    bounds: Mapping[str, tuple[Any, list[Any], np.ndarray]],
+    label: str,
+) -> int:
+    """Raise ValueError if a non-diverged run scores below its member's certified floor at
+    its own budget (MODEL.md §7: no controller, causal or not, lies below the bound).
+    Returns the number of runs checked."""
+    checked = 0
+    for set_name, members in runs.items():
+        if set_name not in bounds:
+            continue
+        _, member_fronts, none = bounds[set_name]
+        for b, m in enumerate(members):
+            if m["diverged"]:
+                continue
+            least = member_fronts[b].floor_at(m["v_rms"])
+            if m["loss_vib"] < least - FLOOR_TOLERANCE * none[b]:
+                raise ValueError(
+                    f"{label} on {set_name} member {b}: loss_vib {m['loss_vib']:.6g} at "
+                    f"v_rms {m['v_rms']:.4g} V lies below the bound's floor {least:.6g}: "
+                    "the bound or the harness is wrong"
+                )
+            checked += 1
+    return checked
+
+
+def run(
+    suite: Any,
+    evaluation: Any,
+    extra: Mapping[str, Any],
+    cache: Path | None,
+    tuned: Mapping[float, Any],
+    tuning: dict[str, Any],
+    lambdas: Sequence[float] = families.LAMBDAS,
+    log: Callable[[str], None] = print,
+) -> Comparison:
+    """The bound of every set, the λ sweeps of paper EMC and IMSC, tuned EMC at its
+    efforts and one point per candidate of `extra` (name → harness candidate, e.g. the
+    RL agents), all scored against `evaluation`'s uncontrolled runs."""
+    from train.harness import evaluate
+
+    none = evaluation.runs["none"]
+    losses = {name: np.asarray([m["loss_vib"] for m in runs]) for name, runs in none.items()}
+    log("the bound of every set ...")
+    bounds = floor.suite_bounds(suite, losses, cache, log)
+    checked = 0
+    for name, per_set in evaluation.runs.items():
+        checked += check_above_floor(per_set, bounds, name)
+
+    def score(candidate: Any, label: str) -> dict[str, list]:
+        nonlocal checked
+        runs = evaluate(suite, {label: candidate}, reference=evaluation).runs[label]
+        checked += check_above_floor(runs, bounds, label)
+        return runs
+
+    log("sweeping the families ...")
+    sweeps = []
+    for family in ("paper_emc", "imsc"):
+        sweeps.append(fronts.sweep(
+            family, "lambda", lambdas,
+            lambda lam, f=family: score(families.lambda_candidate(suite, f, lam), f"{f}@{lam:g}"),
+            bounds, log=log,
+        ))  # fmt: skip
+    if tuned:
+        sweeps.append(fronts.sweep(
+            "tuned_emc", "effort", sorted(tuned, reverse=True),
+            lambda e: score(tuned[e], f"tuned_emc@{e:g}"), bounds,
+            stop_at_divergence=False, log=log,
+        ))  # fmt: skip
+    for name, candidate in extra.items():
+        effort = suite.config.weights.effort
+        sweeps.append(fronts.sweep(name, "effort", [effort], lambda _e, c=candidate, n=name: score(c, n),
+                                   bounds, stop_at_divergence=False, log=log))  # fmt: skip
+    qs = {
+        name: float(np.mean([m["qs_share"] for m in runs if m.get("qs_share") is not None]))
+        for name, runs in none.items()
+    }
+    return Comparison(sweeps, bounds, qs, tuning, checked)
+
+
+def _csv(rows: list[dict[str, Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=fronts.CSV_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: "" if v is None else (repr(v) if isinstance(v, float) else v)
+                         for k, v in row.items()})  # fmt: skip
+    return buffer.getvalue()
+
+
+def write_outputs(
+    out: Path,
+    comparison: Comparison,
+    set_names: Sequence[str],
+    write_text: Callable[[Path, str], None],
+    save_figure: Callable[[Any, Path], None] | None,
+) -> list[Path]:
+    """`fronts.csv` and (with `save_figure`) `fronts.png`: score against pooled v_rms, one
+    panel per set, every family's envelope a line (its other points faint), the region
+    below the bound's floor shaded. Returns the paths written."""
+    write_text(out / "fronts.csv", _csv(fronts.csv_rows(comparison.sweeps)))
+    paths = [out / "fronts.csv"]
+    if save_figure is None:
+        return paths
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(set_names)
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.0), squeeze=False)
+    for ax, set_name in zip(axes[0], set_names, strict=True):
+        set_floor = comparison.bounds[set_name][0]
+        budgets = np.logspace(-3, math.log10(max(20.0, float(set_floor.budget.max()))), 300)
+        ax.fill_between(budgets, 0, set_floor.floor_at(budgets), color="0.85",
+                        label="below the bound (unreachable)")  # fmt: skip
+        ax.plot(set_floor.budget, set_floor.score, "k:", lw=1, label="bound (sweep points)")
+        for i, s in enumerate(comparison.sweeps):
+            points = [p for p in s.on(set_name) if not p.diverged]
+            if not points:
+                continue
+            env = fronts.envelope(points)
+            style = "o-" if len(env) > 1 else "o"
+            ax.plot([p.budget for p in env], [p.score for p in env], style, ms=3,
+                    color=f"C{i % 10}", label=s.family)  # fmt: skip
+            ax.plot([p.budget for p in points], [p.score for p in points], ".",
+                    color=f"C{i % 10}", alpha=0.3)  # fmt: skip
+        ax.set_xscale("log")
+        ax.set_xlim(1e-3, budgets[-1])
+        ax.set_ylim(0, 1.1)
+        ax.set_title(f"{set_name} (qs_share {comparison.qs_share.get(set_name, float('nan')):.2f})")
+        ax.set_xlabel("pooled v_rms (V)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("mean score (loss_vib / no control)")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    save_figure(fig, out / "fronts.png")
+    plt.close(fig)
+    return [*paths, out / "fronts.png"]
+
+
+def _cell(cell: dict[str, Any] | None) -> str:
+    if cell is None:
+        return "—"
+    text = f"{cell['score']:.3g}"
+    if cell["bound_fraction"] is not None:
+        text += f" / {cell['bound_fraction']:.2f}"
+    if not cell["inside"]:
+        text += f" (at {cell['budget']:.2g} V, its end)"
+    return text
+
+
+def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
+    """The report's fronts section: per set, every family's score / bound_fraction at
+    `fronts.REPORT_BUDGETS`, the lowest family there, the paired comparisons against paper
+    EMC's envelope, where each λ sweep stopped, and the quasi-static shares."""
+    budgets = fronts.REPORT_BUDGETS
+    lines = ["## Fronts across voltage budgets", "",
+             "Mean score (loss_vib / no control; 0 perfect, 1 no control) / the set's "
+             "bound_fraction, read on each family's Pareto envelope at the pooled v_rms of "
+             "the column (linear in log budget between its points; beyond its range, at "
+             "its end, as marked). The bound's row is its certified floor.", ""]  # fmt: skip
+    for set_name in set_names:
+        set_floor = comparison.bounds[set_name][0]
+        table = fronts.budget_table(comparison.sweeps, set_name, set_floor, budgets)
+        lines += [f"### {set_name}", "",
+                  f"qs_share of no control: {comparison.qs_share.get(set_name, float('nan')):.3f}", "",
+                  "| family | " + " | ".join(f"{b:g} V" for b in budgets) + " |",
+                  "|---|" + "---|" * len(budgets)]  # fmt: skip
+        for row in table:
+            lines.append(
+                f"| {row['family']} | " + " | ".join(_cell(c) for c in row["cells"]) + " |"
+            )
+        best = [fronts.lowest(table, i) for i in range(len(budgets))]
+        lines += ["", "Lowest family: " + "; ".join(
+            f"{b:g} V: {name or '— (no family spans it)'}" for b, name in zip(budgets, best, strict=True)
+        ) + "."]  # fmt: skip
+        reference = [s for s in comparison.sweeps if s.family == "paper_emc"]
+        if reference:
+            ref_points = reference[0].on(set_name)
+            for s in comparison.sweeps:
+                if s.family == "paper_emc":
+                    continue
+                verdict = fronts.below(s.on(set_name), ref_points)
+                lines.append(
+                    f"- {s.family} against paper EMC's envelope (paired, 95 %): "
+                    f"{verdict['compared']} envelope points inside its budget range, "
+                    f"{verdict['below']} below, {verdict['above']} above."
+                )
+        lines.append("")
+    lines += ["Where the λ sweeps stopped (λ from 10 down, half a decade apart):", ""]
+    for s in comparison.sweeps:
+        if s.knob_name != "lambda":
+            continue
+        stop = ("no member diverged down to the grid's end" if s.first_diverged is None
+                else f"first diverged at λ = {s.first_diverged:.3g}")  # fmt: skip
+        lines.append(f"- {s.family}: last stable λ = {s.last_stable:.3g}; {stop}.")
+    lines += ["", f"No run of any candidate scored below its member's floor "
+              f"({comparison.checked_runs} runs checked)."]  # fmt: skip
+    return "\n".join(lines) + "\n"

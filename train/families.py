@@ -1,0 +1,147 @@
+"""The controller families of the benchmark's fronts, each with its effort knob.
+
+- `paper_emc` and `imsc` over the LQR weighting λ (`LAMBDAS`: a log grid from 10 down to
+  1e−6, half a decade apart, swept from the least voltage down to the first λ at which a
+  member diverges, `train.fronts.sweep`). paper EMC's ratios come from the uncontrolled
+  paper circle at the suite's conditions, as for the paper's λ.
+- `tuned_emc` over the objective's effort weight (`TUNING_EFFORTS`): EMC tuned by
+  gradient descent through whole trajectories (`train.benchmark.tune_emc`) with the
+  objective's `effort` set to each value, from paper EMC's gains. The tuned gains are a
+  committed artefact (`train/benchmark_sets/<version>_tuned_emc.json`), read back
+  exactly; `--retune` (or a missing entry) tunes again and writes the file given.
+
+The objective's effort term is effort · mean((V/V_ref)²) per second; with V_ref = 10 V
+over the 1.301 s members it equals the bound's e ΣV² at e ≈ effort × 1.1e−6 /V², i.e.
+a set multiplier μ = e n / loss_vib_none of about effort × 0.07 on a random smooth
+member: the default 0.1 barely prices voltage, 1000 prices it as much as the bound does
+at a few tenths of a volt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "LAMBDAS",
+    "TUNING_EFFORTS",
+    "lambda_candidate",
+    "load_tuned",
+    "tuned_candidates",
+    "tuned_path",
+]
+
+LAMBDAS = tuple(float(x) for x in np.logspace(1.0, -6.0, 15))
+TUNING_EFFORTS = (0.1, 100.0, 1000.0, 10000.0)  # the first is the objective's default
+
+
+def lambda_candidate(suite: Any, family: str, weighting: float) -> Any:
+    """The `train.harness.Classical` of `family` ("paper_emc" or "imsc") at λ, with the
+    suite's modes, "estimated" velocity and filter cutoff."""
+    import flexjax as fj
+    from flexjax.control import modal_feedback
+    from flexjax.control.emc import imsc_gains
+    from flexjax.presets import paper_simulation_emc
+    from train.harness import Classical
+
+    c = suite.nominal
+    r_ctrl = suite.config.controlled_modes(c)
+    cutoff = suite.config.velocity_cutoff_hz()
+    if family == "imsc":
+        gains = imsc_gains(c, r_ctrl, weighting, "estimated", cutoff)
+    elif family == "paper_emc":
+        params = suite.params
+        motion = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
+        drive = fj.rigid_drive(motion, c)
+        gains, _ = paper_simulation_emc(c, drive, r_ctrl, weighting, "estimated", cutoff)
+    else:
+        raise ValueError(f"no λ family {family!r}; choose 'paper_emc' or 'imsc'")
+    return Classical(modal_feedback, gains, gains.init_state())
+
+
+def tuned_path(version: str) -> Path:
+    """The committed tuned-gains artefact of a frozen test-set version."""
+    from train.testset import SETS
+
+    return SETS / f"{version}_tuned_emc.json"
+
+
+def load_tuned(path: Path) -> dict[str, Any]:
+    """The artefact's entries (effort as text → {"g_q", "g_v", "tuning"}), {} if absent."""
+    if not path.is_file():
+        return {}
+    return json.loads(path.read_text()).get("efforts", {})
+
+
+def _plain(value: Any) -> Any:
+    """JSON for NumPy and JAX values in a tuning summary."""
+    array = np.asarray(value)
+    return array.item() if array.ndim == 0 else array.tolist()
+
+
+def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump(payload, handle, indent=1, default=_plain)
+            handle.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def tuned_candidates(
+    suite: Any,
+    start: Any,
+    efforts: tuple[float, ...] = TUNING_EFFORTS,
+    profile: str = "default",
+    artefact: Path | None = None,
+    retune: bool = False,
+    write: Path | None = None,
+    log: Callable[[str], None] = print,
+) -> tuple[dict[float, Any], dict[str, Any]]:
+    """Tuned EMC at each effort weight: effort → `train.harness.Classical`, and the
+    tuning summaries. Gains are read from `artefact` unless `retune` or missing there;
+    tuned ones are written (with those read) to `write` (None: `artefact`)."""
+    from train.benchmark import tune_emc
+
+    stored = {} if retune or artefact is None else load_tuned(artefact)
+    entries, out = {}, {}
+    for effort in efforts:
+        key = repr(float(effort))
+        entry = stored.get(key)
+        if entry is not None and entry.get("profile") != profile:
+            entry = None  # tuned with another profile's sizes: not this run's artefact
+        if entry is None:
+            weights = dataclasses.replace(suite.config.weights, effort=float(effort))
+            tuned_suite = dataclasses.replace(
+                suite, config=dataclasses.replace(suite.config, weights=weights)
+            )
+            log(f"tuning EMC at effort weight {effort:g}")
+            gains, summary = tune_emc(tuned_suite, start.params, profile, log)
+            entry = {
+                "profile": profile,
+                "g_q": np.asarray(gains.g_q).tolist(),
+                "g_v": np.asarray(gains.g_v).tolist(),
+                "tuning": summary,
+            }
+        entries[key] = entry
+        dtype = start.params.g_q.dtype
+        params = start.params.replace(
+            g_q=jnp.asarray(entry["g_q"], dtype), g_v=jnp.asarray(entry["g_v"], dtype)
+        )
+        out[float(effort)] = dataclasses.replace(start, params=params, state=params.init_state())
+    target = artefact if write is None else write
+    if target is not None and entries != stored:
+        _write_atomic(target, {"format": "flexjax-tuned-emc", "efforts": entries})
+    return out, {k: v["tuning"] for k, v in entries.items()}
