@@ -17,8 +17,8 @@ One command, no flags needed. It
    its `config.json` and `metrics.json` beside it, for every algo present), or, when
    none is present, trains PPO for a short run (`--train-timesteps`);
 5. evaluates everything with the harness (RL agents through the environment), adds the
-   equal-voltage comparisons — each RL agent and tuned EMC with their voltage clipped to
-   paper EMC's peak voltage on each member (`*_vmatched`) — and writes into `--out`: `table.md` and
+   clipped rows — each RL agent and tuned EMC with their voltage clipped to
+   paper EMC's peak voltage on each member (`*_clipped`) — and writes into `--out`: `table.md` and
    `table.csv` (one row per controller, `controller` column, mean and `.std` of every
    metric over the nominal sets), `table_perturbed.csv`, `results.json`, `report.md`
    (which controller wins which metric, plainly) and the plots `metrics.png`,
@@ -40,7 +40,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ import jax
 import numpy as np
 
 from flexjax.metrics import METRIC_KEYS
+from train.files import write_text
 
 __all__ = [
     "DEFAULT_OUT",
@@ -129,8 +130,17 @@ def tune_emc(
     tuned, result = tune_gains(
         profile, batches, start, parametrisation, suite.config.weights, config
     )
+    # Compute budget: control periods simulated by the gradient steps (forward; each also
+    # runs the backward) and by the validation passes.
+    periods = round(profile.horizon_s / suite.params.control_period)
+    steps_done = len(result.history)
+    validations = sum(r.validation is not None for r in result.history) + 1
+    env_steps = periods * (
+        steps_done * batches["train"].size + validations * batches["validation"].size
+    )
     summary = {
         "profile": profile_name,
+        "env_steps": env_steps,
         "seed": TUNING_SEED,
         "trajectory_hashes": {k: v for k, v in hashes.items() if k != "test"},
         **result.summary(),
@@ -145,28 +155,36 @@ def tune_emc(
     return tuned, summary
 
 
-def _agent_dirs(root: Path) -> dict[str, Path]:
-    return {a: root / a for a in RL_ALGOS if (root / a / "model.zip").is_file()}
+def _agent_dirs(root: Path) -> dict[str, list[Path]]:
+    """algo → its seeds' run directories under `root` (`train.learned.seed_dirs`)."""
+    from train.learned import seed_dirs
+
+    return {a: dirs for a in RL_ALGOS if (dirs := seed_dirs(root, a))}
 
 
 def rl_candidates(
-    agents: Mapping[str, Path], log: Callable[[str], None] = print
-) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Harness policies of the saved agents, and their training metadata."""
+    agents: Mapping[str, Sequence[Path]], log: Callable[[str], None] = print
+) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
+    """Harness policies of the saved agents (algo → one per seed) and their training
+    metadata (algo → per seed {"path", "config", "metrics"})."""
     from train.harness import Policy
     from train.rl import load_policy
 
     out, meta = {}, {}
-    for algo, path in agents.items():
-        loaded = load_policy(path)
-        out[algo] = Policy(act=loaded.act, env_kwargs=loaded.env_kwargs)
-        metrics_path = path / "metrics.json"
-        meta[algo] = {
-            "path": str(path),
-            "config": loaded.config,
-            "metrics": json.loads(metrics_path.read_text()) if metrics_path.is_file() else None,
-        }
-        log(f"loaded {algo} from {path}")
+    for algo, paths in agents.items():
+        out[algo], meta[algo] = [], []
+        for path in paths:
+            loaded = load_policy(path)
+            out[algo].append(Policy(act=loaded.act, env_kwargs=loaded.env_kwargs))
+            metrics_path = path / "metrics.json"
+            meta[algo].append({
+                "path": str(path),
+                "config": loaded.config,
+                "metrics": json.loads(metrics_path.read_text()) if metrics_path.is_file() else None,
+            })  # fmt: skip
+        log(
+            f"loaded {algo}: {len(paths)} seed(s) from {paths[0].parent if len(paths) > 1 else paths[0]}"
+        )
     return out, meta
 
 
@@ -186,11 +204,12 @@ def check_test_members_unseen(
     if profile_name is not None:
         sets = split_trajectories(PROFILES[profile_name], TUNING_SEED)
         seen += sets["train"] + sets["validation"]
-    for meta in rl_meta.values():
-        config = meta["config"]
-        for key in ("env_kwargs", "eval_env_kwargs"):
-            if config.get(key):
-                seen += EnvConfig(**config[key]).trajectories()
+    for seeds in rl_meta.values():
+        for meta in seeds:
+            config = meta["config"]
+            for key in ("env_kwargs", "eval_env_kwargs"):
+                if config.get(key):
+                    seen += EnvConfig(**config[key]).trajectories()
     test = [t for s in suite.sets for t in s.trajectories]
     hashes = check_disjoint({"test": test, "training": seen})
     return {name: len(set(values)) for name, values in hashes.items()}
@@ -263,10 +282,7 @@ def winners(table: Mapping[str, Mapping[str, Any]], exclude: set[str]) -> dict[s
 # --------------------------------------------------------------------------- output
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+_atomic_write = write_text
 
 
 def _save_figure(fig: Any, path: Path) -> None:
@@ -382,7 +398,7 @@ def report_text(
             f"{_fmt(emc.get('v_peak'))} V. Better on: {', '.join(better) or 'nothing'}; "
             f"worse on: {', '.join(worse) or 'nothing'}."
         )
-        matched = table.get(f"{algo}_vmatched")
+        matched = table.get(f"{algo}_clipped")
         if matched is not None:
             verdict = (
                 "beats"
@@ -403,8 +419,8 @@ def report_text(
             f"- loss {_fmt(tuned.get('loss'))} vs paper EMC {_fmt(emc.get('loss'))}, at v_peak "
             f"{_fmt(tuned.get('v_peak'))} V (paper EMC {_fmt(emc.get('v_peak'))} V).",
         ]
-        if "tuned_emc_vmatched" in table:
-            m = table["tuned_emc_vmatched"]
+        if "tuned_emc_clipped" in table:
+            m = table["tuned_emc_clipped"]
             lines.append(
                 f"- held to paper EMC's peak voltage: loss {_fmt(m.get('loss'))}, rms_residual_mm "
                 f"{_fmt(m.get('rms_residual_mm'))}."
@@ -465,6 +481,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--retune", action="store_true", help="tune EMC again instead of reading the artefact"
     )
     p.add_argument("--no-fronts", action="store_true", help="skip the bound and the fronts")
+    p.add_argument(
+        "--robustness", action="store_true",
+        help="score against σ (0, 5, 20, 50 mV) and a one-sample delay (robustness.png)",
+    )  # fmt: skip
     p.add_argument("--no-rl", action="store_true", help="skip the RL agents")
     p.add_argument("--no-plots", action="store_true")
     return p
@@ -477,13 +497,13 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={args.devices}"
     # A script may set JAX's configuration; the library never does.
     jax.config.update("jax_enable_x64", True)
-    from train import compare, families, floor, fronts, testset
+    from train import compare, families, floor, fronts, learned, robustness, testset
     from train.harness import HarnessConfig, evaluate, make_suite
 
     start = time.perf_counter()
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     try:
-        sizes = dict(n_random_smooth=2, n_point_to_point=2, n_perturbed=2) if args.quick else {}
+        sizes = testset.QUICK if args.quick else {}
         config = HarnessConfig(sensor_noise=args.noise, seed=args.seed, **sizes)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -518,8 +538,9 @@ def main(argv: list[str] | None = None) -> int:
         path = train(
             "ppo", out / "agents" / "ppo", quick=args.quick, timesteps=args.train_timesteps
         )
-        agents, trained_here = {"ppo": Path(path)}, True
-    policies, rl_meta = rl_candidates(agents, log) if agents else ({}, {})
+        agents, trained_here = {"ppo": [Path(path)]}, True
+    seeds, rl_meta = rl_candidates(agents, log) if agents else ({}, {})
+    policies = {algo: per_seed[0] for algo, per_seed in seeds.items()}  # the table: seed 0
     candidates.update(policies)
     profile = None if args.no_tune else ("quick" if args.quick else "default")
     unseen = check_test_members_unseen(suite, profile, rl_meta)
@@ -542,9 +563,9 @@ def main(argv: list[str] | None = None) -> int:
     }
     matched = {}
     for algo, policy in policies.items():
-        matched[f"{algo}_vmatched"] = dataclasses.replace(policy, voltage_limit=vmatch)
+        matched[f"{algo}_clipped"] = dataclasses.replace(policy, voltage_limit=vmatch)
     if "tuned_emc" in candidates:
-        matched["tuned_emc_vmatched"] = dataclasses.replace(
+        matched["tuned_emc_clipped"] = dataclasses.replace(
             candidates["tuned_emc"], voltage_limit=vmatch
         )
     extra = evaluate(suite, matched, mesh=mesh, keep_records=True, log=log, reference=evaluation)
@@ -555,8 +576,16 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_fronts:
         cache = floor.cache_path(testset.CURRENT) if frozen else out / "bound.json"
         comparison = compare.run(
-            suite, evaluation, policies, cache, tuned_family, tuning or {}, log=log
+            suite, evaluation, seeds, cache, tuned_family, tuning or {}, log=log
         )
+
+    studied = None
+    if args.robustness:
+        # The front-runners at one budget: each family at its default knob (paper EMC's λ,
+        # about 0.27 V on the paper circle; tuned EMC at the default effort; the agents).
+        chosen = {n: c for n, c in candidates.items() if n != "none" and not c.privileged}
+        log(f"robustness: {', '.join(chosen)} against σ and a one-sample delay ...")
+        studied = robustness.run(config, chosen, log=log, suite=suite)
 
     names = list(candidates) + list(matched)
     privileged = {n for n, c in {**candidates, **matched}.items() if c.privileged}
@@ -572,7 +601,7 @@ def main(argv: list[str] | None = None) -> int:
         f"members. Control period {suite.params.control_period * 1e3:g} ms, estimated velocity "
         f"(low-pass {config.velocity_cutoff_hz():g} Hz), {suite.config.controlled_modes(suite.nominal)} "
         f"controlled modes, sensor noise σ = {config.sensor_noise:g} V, float64, test seed "
-        f"{config.seed}. Equal-voltage rows (`*_vmatched`): voltage clipped, member by member, to "
+        f"{config.seed}. Clipped rows (`*_clipped`, a clip, not an equal budget): voltage clipped, member by member, to "
         f"paper EMC's peak voltage on that member. Command: "
         f"`{' '.join(['python -m train.benchmark', *(argv if argv is not None else sys.argv[1:])])}`."
     )
@@ -588,12 +617,25 @@ def main(argv: list[str] | None = None) -> int:
             f"| {name} | " + " | ".join(_fmt(per_set[s][name]["loss"]) for s in per_set) + " |\n"
         )
     set_names = [s.name for s in suite.sets]
+    if rl_meta and not args.no_plots:
+        learned.learning_curves(rl_meta, out / "learning_curves.png", _save_figure)
+        report += "\n![learning curves](learning_curves.png)\n"
+    report += "\n## Compute budget\n\n| method | wall-clock (s) | env steps | gradient steps |\n"
+    report += "|---|---|---|---|\n"
+    for row in learned.compute_rows(rl_meta, tuning or {}):
+        report += (f"| {row['method']} | {_fmt(row['wall_s'])} | {_fmt(row['env_steps'])} | "
+                   f"{_fmt(row['gradient_steps'])} |\n")  # fmt: skip
     if comparison is not None:
         report += "\n" + compare.report_section(comparison, set_names)
         saver = None if args.no_plots else _save_figure
         written = compare.write_outputs(out, comparison, set_names, _atomic_write, saver)
         if not args.no_plots:
             report += f"\n![fronts]({written[-1].name})\n"
+    if studied is not None:
+        report += "\n" + robustness.report_section(studied)
+        if not args.no_plots:
+            robustness.plot(studied, out / "robustness.png", _save_figure)
+            report += "\n![robustness](robustness.png)\n"
     plots = []
     if not args.no_plots:
         best_rl = min(rl_names, key=lambda n: table[n]["loss"] or math.inf) if rl_names else None
@@ -614,6 +656,7 @@ def main(argv: list[str] | None = None) -> int:
         "tuning": tuning,
         "fronts": None if comparison is None else fronts.csv_rows(comparison.sweeps),
         "qs_share": None if comparison is None else comparison.qs_share,
+        "robustness": None if studied is None else robustness.to_rows(studied),
         "runs_checked_against_the_floor": None if comparison is None else comparison.checked_runs,
         "distinct_trajectories": unseen,
         "agents": rl_meta,

@@ -14,13 +14,14 @@ import csv
 import dataclasses
 import io
 import math
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from train import families, floor, fronts
+from train import families, floor, fronts, learned
 
 __all__ = ["Comparison", "check_above_floor", "run", "report_section", "write_outputs"]
 
@@ -34,6 +35,8 @@ class Comparison:
     qs_share: dict[str, float]  # set → mean qs_share of its members
     tuning: dict[str, Any]
     checked_runs: int  # runs checked against their member's floor
+    learned: dict[str, list[dict[str, list]]] = dataclasses.field(default_factory=dict)
+    # learned family → per seed: set → member metrics
 
 
 def check_above_floor(
@@ -66,7 +69,7 @@ def check_above_floor(
 def run(
     suite: Any,
     evaluation: Any,
-    extra: Mapping[str, Any],
+    extra: Mapping[str, Sequence[Any]],
     cache: Path | None,
     tuned: Mapping[float, Any],
     tuning: dict[str, Any],
@@ -74,8 +77,9 @@ def run(
     log: Callable[[str], None] = print,
 ) -> Comparison:
     """The bound of every set, the λ sweeps of paper EMC and IMSC, tuned EMC at its
-    efforts and one point per candidate of `extra` (name → harness candidate, e.g. the
-    RL agents), all scored against `evaluation`'s uncontrolled runs."""
+    efforts and one point per learned family of `extra` (name → its seeds' harness
+    candidates, e.g. the RL agents: the point averages the seeds, `train.learned`), all
+    scored against `evaluation`'s uncontrolled runs."""
     from train.harness import evaluate
 
     none = evaluation.runs["none"]
@@ -86,13 +90,21 @@ def run(
     for name, per_set in evaluation.runs.items():
         checked += check_above_floor(per_set, bounds, name)
 
+    from tqdm import tqdm
+
+    total = 2 * len(lambdas) + len(tuned) + sum(len(seeds) for seeds in extra.values())
+    bar = tqdm(total=total, desc="fronts", unit="candidate", file=sys.stderr, leave=False)
+    shown = log
+    log = lambda text: bar.write(text, file=sys.stderr)  # noqa: E731  (lines above the bar)
+
     def score(candidate: Any, label: str) -> dict[str, list]:
         nonlocal checked
         runs = evaluate(suite, {label: candidate}, reference=evaluation).runs[label]
         checked += check_above_floor(runs, bounds, label)
+        bar.update()
         return runs
 
-    log("sweeping the families ...")
+    shown(f"sweeping the families ({total} candidates at most) ...")
     sweeps = []
     for family in ("paper_emc", "imsc"):
         sweeps.append(fronts.sweep(
@@ -106,15 +118,21 @@ def run(
             lambda e: score(tuned[e], f"tuned_emc@{e:g}"), bounds,
             stop_at_divergence=False, log=log,
         ))  # fmt: skip
-    for name, candidate in extra.items():
+    learned_runs = {}
+    for name, seeds in extra.items():
+        # Every seed is scored; the family's point averages each member over the seeds,
+        # so that no seed is picked after the fact (train.learned).
+        learned_runs[name] = [score(c, f"{name}_seed{k}") for k, c in enumerate(seeds)]
         effort = suite.config.weights.effort
-        sweeps.append(fronts.sweep(name, "effort", [effort], lambda _e, c=candidate, n=name: score(c, n),
-                                   bounds, stop_at_divergence=False, log=log))  # fmt: skip
+        average = learned.seed_average(learned_runs[name])
+        sweeps.append(fronts.sweep(name, "effort", [effort], lambda _e, a=average: a, bounds,
+                                   stop_at_divergence=False, log=log))  # fmt: skip
+    bar.close()
     qs = {
         name: float(np.mean([m["qs_share"] for m in runs if m.get("qs_share") is not None]))
         for name, runs in none.items()
     }
-    return Comparison(sweeps, bounds, qs, tuning, checked)
+    return Comparison(sweeps, bounds, qs, tuning, checked, learned_runs)
 
 
 def _csv(rows: list[dict[str, Any]]) -> str:
@@ -189,6 +207,41 @@ def _cell(cell: dict[str, Any] | None) -> str:
     return text
 
 
+def learned_section(comparison: Comparison, set_names: Sequence[str]) -> list[str]:
+    """Lines on each learned family: its seeds' mean score with the two-level interval
+    (seeds, then members), and the paired difference against paper EMC's envelope at each
+    seed's budget, per set."""
+    if not comparison.learned:
+        return []
+    lines = ["### Learned controllers (two-level statistics: seeds, then members)", "",
+             "| family | set | seeds | mean score [95 %] | pooled v_rms (V) | "
+             "minus paper EMC at the same budget [95 %] |", "|---|---|---|---|---|---|"]  # fmt: skip
+    emc = next((s for s in comparison.sweeps if s.family == "paper_emc"), None)
+    for name, runs_by_seed in comparison.learned.items():
+        for set_name in set_names:
+            per_seed = [runs[set_name] for runs in runs_by_seed]
+            if any(m["diverged"] for members in per_seed for m in members):
+                lines.append(f"| {name} | {set_name} | {len(per_seed)} | diverged | — | — |")
+                continue
+            scores = np.asarray([[m["score"] for m in members] for members in per_seed])
+            mean, low, high = learned.two_level_interval(scores)
+            budget = float(np.sqrt(np.mean([m["v_rms"] ** 2 for ms in per_seed for m in ms])))
+            diff = "—"
+            if emc is not None:
+                envelope = fronts.envelope(emc.on(set_name))
+                d = learned.two_level_difference(
+                    per_seed, lambda b, e=envelope: fronts.interpolate(e, b)
+                )
+                if d is not None:
+                    verdict = "below" if d[2] < 0 else "above" if d[1] > 0 else "neither"
+                    diff = f"{d[0]:+.3g} [{d[1]:+.3g}, {d[2]:+.3g}]: {verdict}"
+                else:
+                    diff = "outside paper EMC's budget range"
+            lines.append(f"| {name} | {set_name} | {len(per_seed)} | {mean:.3g} "
+                         f"[{low:.3g}, {high:.3g}] | {budget:.3g} | {diff} |")  # fmt: skip
+    return [*lines, ""]
+
+
 def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
     """The report's fronts section: per set, every family's score / bound_fraction at
     `fronts.REPORT_BUDGETS`, the lowest family there, the paired comparisons against paper
@@ -227,6 +280,7 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
                     f"{verdict['below']} below, {verdict['above']} above."
                 )
         lines.append("")
+    lines += learned_section(comparison, set_names)
     lines += ["Where the λ sweeps stopped (λ from 10 down, half a decade apart):", ""]
     for s in comparison.sweeps:
         if s.knob_name != "lambda":

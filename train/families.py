@@ -11,24 +11,25 @@
   exactly; `--retune` (or a missing entry) tunes again and writes the file given.
 
 The objective's effort term is effort · mean((V/V_ref)²) per second; with V_ref = 10 V
-over the 1.301 s members it equals the bound's e ΣV² at e ≈ effort × 1.1e−6 /V², i.e.
-a set multiplier μ = e n / loss_vib_none of about effort × 0.07 on a random smooth
-member: the default 0.1 barely prices voltage, 1000 prices it as much as the bound does
-at a few tenths of a volt.
+and 1 ms periods it equals the bound's e ΣV² at e = effort × 1.1e−6 /V², i.e. a set
+multiplier μ = e n / loss_vib_none ≈ 0.013 × effort / loss_vib_none on a 1.301 s member
+(n = 11,709 values): about 0.004 × effort on the paper circle and 0.06 × effort on a
+random smooth member. The default 0.1 barely prices voltage; 1e4 prices it about as the
+bound's floor does near 0.03–0.1 V.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
+
+from train.files import write_json
 
 __all__ = [
     "LAMBDAS",
@@ -87,19 +88,6 @@ def _plain(value: Any) -> Any:
     return array.item() if array.ndim == 0 else array.tolist()
 
 
-def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(payload, handle, indent=1, default=_plain)
-            handle.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def tuned_candidates(
     suite: Any,
     start: Any,
@@ -143,5 +131,5 @@ def tuned_candidates(
         out[float(effort)] = dataclasses.replace(start, params=params, state=params.init_state())
     target = artefact if write is None else write
     if target is not None and entries != stored:
-        _write_atomic(target, {"format": "flexjax-tuned-emc", "efforts": entries})
+        write_json(target, {"format": "flexjax-tuned-emc", "efforts": entries}, default=_plain)
     return out, {k: v["tuning"] for k, v in entries.items()}

@@ -9,7 +9,8 @@ at its own budget; the set floor gives the set's.
 
 The bound depends only on the members and the plant, so it is cached on disk: one JSON
 file per frozen test-set version (`train/benchmark_sets/<version>_bound.json`, committed
-for the default suite), holding each member's front without its voltages. A member is
+for the default suite), holding each member's front without its voltages, in one section
+per conditions key. A member is
 found by its content (the digest of its trajectory and plant in
 `train.harness.MemberSet.member_ids`, not its set or index: the paper circle's nominal
 front serves the paper-circle set and nothing else, a perturbed member has its own
@@ -23,9 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -36,6 +35,7 @@ import numpy as np
 
 from flexjax.bound import VERSION, Front, SetFloor, bound_front, set_efforts, set_floor
 from flexjax.metrics import bound_fraction
+from train.files import write_json
 
 __all__ = [
     "MULTIPLIERS",
@@ -49,6 +49,7 @@ __all__ = [
 # μ_k of the set sweep, 1/V² on the pooled mean square: the slope of the floor runs from
 # about 1e3 per V² near zero budget to 1e−4 per V² where the box binds (several volts).
 MULTIPLIERS = np.logspace(-4.0, 3.0, 29)
+_FORMAT = "flexjax-bound-cache/1"
 _FIELDS = ("efforts", "loss_vib", "sum_sq", "v_rms", "v_peak", "objective", "lower", "kkt",
            "n_active")  # fmt: skip
 
@@ -85,19 +86,6 @@ def _read(path: Path) -> dict[str, Any]:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return {}  # unreadable: rebuilt
-
-
-def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(payload, handle, indent=0)
-            handle.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _to_json(front: Front) -> dict[str, Any]:
@@ -142,8 +130,11 @@ def set_bounds(
     n_values = 3 * m * s.n_samples
     efforts = set_efforts(multipliers, loss_vib_none, n_values)  # (B, K)
     key = conditions_key(suite, multipliers)
+    # One section per conditions key: other conditions (another dtype, weights or grid)
+    # add their own section and never overwrite the committed fronts.
     payload = _read(cache) if cache is not None else {}
-    stored = payload.get("members", {}) if payload.get("conditions") == key else {}
+    sections = payload.get("conditions", {}) if payload.get("format") == _FORMAT else {}
+    stored = dict(sections.get(key, {}))
     fronts, solved = [], 0
     for b, member_id in enumerate(s.member_ids()):
         content = _content(member_id)
@@ -159,7 +150,8 @@ def set_bounds(
         fronts.append(front)
         solved += 1
         if cache is not None:  # written after each member: an interrupted build keeps its work
-            _write_atomic(cache, {"conditions": key, "members": stored})
+            sections = {**sections, key: stored}
+            write_json(cache, {"format": _FORMAT, "conditions": sections}, indent=0)
     none = np.asarray([f.loss_vib_none for f in fronts])
     if not np.allclose(none, loss_vib_none, rtol=1e-8, atol=0):
         raise ValueError(
@@ -207,8 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     from train import testset
     from train.harness import HarnessConfig, evaluate, make_suite
 
-    sizes = dict(n_random_smooth=2, n_point_to_point=2, n_perturbed=2) if args.quick else {}
-    suite = make_suite(HarnessConfig(**sizes))
+    suite = make_suite(HarnessConfig(**(testset.QUICK if args.quick else {})))
     testset.check(suite)
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     none = evaluate(suite, {}).runs["none"]

@@ -40,12 +40,13 @@ import pickle
 import platform
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from train.files import atomic_write
 
 __all__ = [
     "AGENT_FILES",
@@ -92,8 +93,6 @@ PLANT_KWARGS: dict[str, Any] = {
 RANDOMIZE = {"frequency": 0.05, "damping": 0.2, "sensor_gain": 0.05, "actuator_gain": 0.05}
 INITIAL_ACTION_STD = 0.05  # 1 V (EMC needs under half a volt; 20 V would shake the links)
 EPISODE_STEPS = 1300  # random-smooth: 1.0 s of motion + 0.3 s of rest at 1 ms
-_UMASK = os.umask(0o022)
-os.umask(_UMASK)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -285,7 +284,21 @@ def _callbacks(
                         old.unlink()
             return result
 
+    class EvalClock(BaseCallback):
+        """After each evaluation: the wall-clock seconds since this callback's creation
+        (just before learning starts; evaluations included), for learning curves."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.start = time.perf_counter()
+            self.wall_s: list[float] = []
+
+        def _on_step(self) -> bool:
+            self.wall_s.append(time.perf_counter() - self.start)
+            return True
+
     best_stats = SaveBestStats()
+    clock = EvalClock()
     evaluation = EvalCallback(
         eval_env,
         n_eval_episodes=eval_env.num_envs,
@@ -294,8 +307,10 @@ def _callbacks(
         log_path=str(out),
         deterministic=True,
         callback_on_new_best=best_stats,
+        callback_after_eval=clock,
         verbose=0,
     )
+    evaluation.clock = clock
     evaluation.best_mean_reward = best_so_far
     checkpoints = Checkpoints(
         save_freq=max(profile.checkpoint_freq // n_envs, 1),
@@ -372,18 +387,7 @@ class _Linear:
 # -------------------------------------------------------------------------------- helpers
 
 
-def _atomic(path: Path, write: Any) -> None:
-    """`write(tmp)` to a temporary file beside `path`, then rename it onto `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp's 0600 would differ from other outputs
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+_atomic = atomic_write
 
 
 def _write_json(path: Path, payload: dict[str, Any]) -> None:
@@ -646,11 +650,12 @@ def train(
         best, best_step = float(np.mean(final)), int(model.num_timesteps)
     elif best_step is None:  # the best evaluation came from before the resume
         best_step = previous.get("best_timestep")
+    steps, results = evaluation.evaluations_timesteps, evaluation.evaluations_results
+    walls = evaluation.clock.wall_s
+    walls = walls if len(walls) == len(steps) else [None] * len(steps)
     history = [
-        {"timestep": int(t), "mean_reward": float(np.mean(r))}
-        for t, r in zip(
-            evaluation.evaluations_timesteps, evaluation.evaluations_results, strict=True
-        )
+        {"timestep": int(t), "mean_reward": float(np.mean(r)), "wall_s": w}
+        for t, r, w in zip(steps, results, walls, strict=True)
     ]
     metrics = {
         "algo": algo,

@@ -15,16 +15,22 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from flexjax.trajectories import describe_trajectory, trajectory_hash
+from train.files import write_json
 
-__all__ = ["CURRENT", "SETS", "check", "freeze", "load"]
+__all__ = ["CURRENT", "MEMBER_FIELDS", "QUICK", "SETS", "check", "freeze", "load"]
 
 SETS = Path(__file__).resolve().parent / "benchmark_sets"
 CURRENT = "v1"
+# The quick profile's set sizes (benchmark, score, floor): a prefix of every frozen set.
+QUICK = {"n_random_smooth": 2, "n_point_to_point": 2, "n_perturbed": 2}
+# Configuration fields that define the members or their drives (not the noise, the set
+# sizes of a prefix, or the objective's weights).
+MEMBER_FIELDS = ("control_period", "dt", "r_sim", "saturation", "spread", "point_to_point_s",
+                 "seed")  # fmt: skip
 
 
 def _entries(suite: Any) -> dict[str, list[dict[str, Any]]]:
@@ -51,16 +57,7 @@ def freeze(suite: Any, path: str | os.PathLike) -> Path:
         "config": _jsonable(dataclasses.asdict(suite.config)),
         "sets": _entries(suite),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(payload, handle, indent=1)
-            handle.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_json(path, payload)
     return path
 
 
@@ -76,7 +73,17 @@ def check(suite: Any, version: str = CURRENT) -> dict[str, int]:
     """Raise ValueError unless every member of `suite` is the frozen member of the same
     set and index (its id: trajectory content and plant); a smaller suite must be a
     prefix of each frozen set. Returns the number of members checked per set."""
-    frozen = load(version)["sets"]
+    data = load(version)
+    frozen = data["sets"]
+    # The members' ids cover trajectory and plant; the drives and the bound also depend on
+    # the timing and the amplifier, so those must match the frozen configuration too.
+    config = _jsonable(dataclasses.asdict(suite.config))
+    for field in MEMBER_FIELDS:
+        if config[field] != data["config"][field]:
+            raise ValueError(
+                f"{field}={config[field]!r} differs from the frozen test set {version}'s "
+                f"{data['config'][field]!r}"
+            )
     checked = {}
     for name, entries in _entries(suite).items():
         if name not in frozen:

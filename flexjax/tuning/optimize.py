@@ -136,6 +136,7 @@ class OptimizationResult:
         """The run in JSON-able numbers (for configuration records)."""
         return {
             "stopped": self.stopped,
+            "steps_done": len(self.history),
             "best_step": self.best_step,
             "initial_train_loss": self.initial_loss,
             "final_train_loss": self.final_loss,

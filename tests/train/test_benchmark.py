@@ -19,8 +19,8 @@ EXPECTED = {
     "paper_emc_ideal",
     "tuned_emc",
     "ppo",
-    "ppo_vmatched",
-    "tuned_emc_vmatched",
+    "ppo_clipped",
+    "tuned_emc_clipped",
 }
 
 
@@ -51,10 +51,24 @@ def test_quick_benchmark_writes_every_output(run):
     # Equal-voltage rows stay within paper EMC's peak voltage on every member, so on the
     # mean too.
     limit = float(by_name["paper_emc"]["v_peak"])
-    assert float(by_name["ppo_vmatched"]["v_peak"]) <= limit * (1 + 1e-6)
-    assert float(by_name["tuned_emc_vmatched"]["v_peak"]) <= limit * (1 + 1e-9)
+    assert float(by_name["ppo_clipped"]["v_peak"]) <= limit * (1 + 1e-6)
+    assert float(by_name["tuned_emc_clipped"]["v_peak"]) <= limit * (1 + 1e-9)
     report = (out / "report.md").read_text()
     assert "ppo" in report and ("does not beat" in report or "beats" in report)
+    # The fronts: every family on every set, the floor check stated, the figures written.
+    for name in ("fronts.png", "learning_curves.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    fronts = list(csv.DictReader((out / "fronts.csv").open()))
+    sets = {"paper_circle", "random_smooth", "point_to_point", "perturbed"}
+    for family in ("paper_emc", "imsc", "tuned_emc", "ppo"):
+        assert {r["set"] for r in fronts if r["controller"] == family} == sets, family
+    lambdas = [float(r["knob"]) for r in fronts if r["controller"] == "paper_emc"]
+    assert len(set(lambdas)) >= 5  # a λ sweep, not one point
+    for r in fronts:
+        if r["diverged"] == "":
+            assert 0 <= float(r["score_ci_low"]) <= float(r["score"]) <= float(r["score_ci_high"])
+    assert "## Fronts across voltage budgets" in report and "runs checked" in report
+    assert "## Compute budget" in report
 
 
 def test_saved_agent_reproduces_the_benchmarks_numbers(run):
@@ -101,6 +115,7 @@ def test_a_test_member_in_training_is_refused():
     assert counts["test"] == 3 and counts["training"] == 0
     member = suite.set("random_smooth").trajectories[0]
     copy = dataclasses.replace(member)  # the same motion, another object
-    leaked = {"ppo": {"config": {"env_kwargs": {"scenario": [fj.PaperCircle(radius=0.011), copy]}}}}
+    pool = {"scenario": [fj.PaperCircle(radius=0.011), copy]}
+    leaked = {"ppo": [{"config": {}}, {"config": {"env_kwargs": pool}}]}  # seed 1's pool
     with pytest.raises(ValueError, match="set 'training' is trajectory 1 of set 'test'"):
         check_test_members_unseen(suite, None, leaked)

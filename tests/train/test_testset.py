@@ -9,7 +9,7 @@ from flexjax.randomize import PlantSpread
 from train import testset
 from train.harness import HarnessConfig, make_suite
 
-QUICK = dict(n_random_smooth=2, n_point_to_point=2, n_perturbed=2)
+QUICK = testset.QUICK
 
 
 @pytest.fixture(scope="module")
@@ -38,12 +38,19 @@ def test_a_drifted_trajectory_is_refused(quick_suite):
         testset.check(suite)
 
 
-def test_a_drifted_plant_is_refused():
-    suite = make_suite(HarnessConfig(**QUICK, spread=PlantSpread(frequency=0.06)))
-    with pytest.raises(ValueError, match="set 'perturbed' drifted"):
+def test_a_drifted_plant_is_refused(quick_suite):
+    s = quick_suite.set("perturbed")
+    moved = dataclasses.replace(s, constants=s.constants.replace(omega=s.constants.omega * 1.001))
+    suite = dataclasses.replace(
+        quick_suite, sets=[moved if x.name == s.name else x for x in quick_suite.sets]
+    )
+    with pytest.raises(ValueError, match="member 0 of set 'perturbed' drifted"):
         testset.check(suite)
+    # A configuration that would draw other plants is refused on its face.
+    with pytest.raises(ValueError, match="spread=.* differs from the frozen test set"):
+        testset.check(make_suite(HarnessConfig(**QUICK, spread=PlantSpread(frequency=0.06))))
 
 
 def test_another_seed_is_not_the_frozen_set():
-    with pytest.raises(ValueError, match="drifted"):
+    with pytest.raises(ValueError, match="seed=1 differs from the frozen test set"):
         testset.check(make_suite(HarnessConfig(**QUICK, seed=1)))
