@@ -182,6 +182,11 @@ def write_outputs(
                     color=f"C{i % 10}", label=s.family)  # fmt: skip
             ax.plot([p.budget for p in points], [p.score for p in points], ".",
                     color=f"C{i % 10}", alpha=0.3)  # fmt: skip
+            for p in env:  # off the axis (worse than no control): an arrow at the top
+                if p.score > 1.1:
+                    ax.annotate(f"{p.score:.2g}", (p.budget, 1.08), color=f"C{i % 10}",
+                                ha="center", va="top", fontsize=7)  # fmt: skip
+                    ax.plot([p.budget], [1.09], "^", color=f"C{i % 10}", ms=5)
         ax.set_xscale("log")
         ax.set_xlim(1e-3, budgets[-1])
         ax.set_ylim(0, 1.1)

@@ -114,10 +114,10 @@ def two_level_difference(
 def learning_curves(
     meta: Mapping[str, Sequence[Mapping[str, Any]]], path: Path, save_figure: Callable
 ) -> Path:
-    """`learning_curves.png`: each seed's held-out evaluation return relative to the zero
-    action's on the same episodes (the validation pool; its reward includes the effort
-    term, so it is the score's analogue, not the test score) against env steps and
-    against wall-clock seconds. `meta`: algo → per seed {"metrics": metrics.json}."""
+    """`learning_curves.png`: each seed's held-out evaluation loss (minus its return)
+    over the zero action's on the same episodes (the validation pool; the loss includes
+    the effort term, so it is the score's analogue, not the test score) against env steps
+    and against wall-clock seconds. `meta`: algo → per seed {"metrics": metrics.json}."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -142,7 +142,7 @@ def learning_curves(
     axes[1].set_xlabel("wall-clock s (training, evaluations included)")
     for ax in axes:
         ax.axhline(1.0, color="k", lw=0.8, ls=":")
-        ax.set_ylabel("eval return / zero-action return")
+        ax.set_ylabel("held-out loss / zero-action loss (lower is better)")
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
