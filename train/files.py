@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write", "write_json", "write_text"]
+__all__ = ["atomic_write", "plain", "write_json", "write_text"]
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -39,3 +39,12 @@ def write_text(path: Path, text: str) -> None:
 def write_json(path: Path, payload: Any, indent: int = 1, default: Callable | None = None) -> None:
     """`payload` as JSON (and a final newline) to `path`, atomically."""
     write_text(path, json.dumps(payload, indent=indent, default=default) + "\n")
+
+
+def plain(value: Any) -> Any:
+    """`value` with tuples as lists, recursively through dicts and lists (JSON's types)."""
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    return value

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from train import compare, floor, fronts, testset
+from train.files import plain
 from train.harness import (
     NOMINAL_SETS,
     Classical,
@@ -85,7 +86,7 @@ class ScoreTable:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON types only: dicts, lists, str, int, bool, finite floats and None."""
-        return _plain(dataclasses.asdict(self))
+        return plain(dataclasses.asdict(self))
 
     def to_markdown(self) -> str:
         mark = " †" if self.privileged else ""
@@ -110,14 +111,6 @@ class ScoreTable:
                   "control); bound_fraction: (1 − score) / (1 − the bound's score) at the pooled "
                   f"v_rms. {self.checked_runs} runs checked above the bound's floor."]  # fmt: skip
         return "\n".join(lines) + "\n"
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
 
 
 def _row(set_name: str, point: fronts.FrontPoint, n: int, n_diverged: int) -> SetRow:

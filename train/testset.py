@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from flexjax.trajectories import describe_trajectory, trajectory_hash
-from train.files import write_json
+from train.files import plain, write_json
 
 __all__ = ["CURRENT", "MEMBER_FIELDS", "QUICK", "SETS", "check", "freeze", "load"]
 
@@ -54,7 +54,7 @@ def freeze(suite: Any, path: str | os.PathLike) -> Path:
     payload = {
         "format": "flexjax-benchmark-members",
         "version": path.stem,
-        "config": _jsonable(dataclasses.asdict(suite.config)),
+        "config": plain(dataclasses.asdict(suite.config)),
         "sets": _entries(suite),
     }
     write_json(path, payload)
@@ -77,7 +77,7 @@ def check(suite: Any, version: str = CURRENT) -> dict[str, int]:
     frozen = data["sets"]
     # The members' ids cover trajectory and plant; the drives and the bound also depend on
     # the timing and the amplifier, so those must match the frozen configuration too.
-    config = _jsonable(dataclasses.asdict(suite.config))
+    config = plain(dataclasses.asdict(suite.config))
     for field in MEMBER_FIELDS:
         if config[field] != data["config"][field]:
             raise ValueError(
@@ -103,11 +103,3 @@ def check(suite: Any, version: str = CURRENT) -> dict[str, int]:
                 )
         checked[name] = len(entries)
     return checked
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value

@@ -17,6 +17,12 @@ from flexjax.control.emc import (
     online_emc,
 )
 from flexjax.control.estimation import RateEstimator, estimate_rate, lowpass_coefficient
+from flexjax.control.feedforward import (
+    Feedforward,
+    feedforward,
+    feedforward_params,
+    with_feedback,
+)
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import (
     ModalGains,
@@ -32,6 +38,7 @@ from flexjax.control.ppf import PPF, ppf
 
 __all__ = [
     "DelayState",
+    "Feedforward",
     "ModalGains",
     "OnlineEMC",
     "PPF",
@@ -43,6 +50,8 @@ __all__ = [
     "emc_gains",
     "emc_ratios",
     "estimate_rate",
+    "feedforward",
+    "feedforward_params",
     "imsc_gains",
     "lowpass_coefficient",
     "lqr_gains",
@@ -57,4 +66,5 @@ __all__ = [
     "ppf",
     "synthesizer_matrix",
     "velocity_feedback",
+    "with_feedback",
 ]

@@ -125,11 +125,9 @@ def test_paper_numbers_are_the_printed_values(output):
         assert rows[key]["ours"] == pytest.approx(rows[key]["paper"], rel=1e-12)
 
 
-def test_emc_ratios_equal_an_independent_recomputation(output):
-    """c_ij = (E_ij / E_i1)(ω_i1 / ω_ij), E = mean(ω² q̂² + q̂̇²), q̂ = W_s λ_s A_s q from
-    the recorded q of an uncontrolled rollout, W_s = pinv(A_s[:, :3]) / λ_s (NumPy)."""
-    _, payload, rows = output
-    config = payload["config"]
+def _uncontrolled_circle(config):
+    """(params, constants, trajectory, sampled motion, recorded samples) of an uncontrolled
+    flexjax rollout of the reproduction's paper circle (its n_rev, ramp and rest)."""
     params = fj.PlantParams()
     constants = fj.model_constants(params)
     trajectory = fj.PaperCircle(
@@ -138,7 +136,15 @@ def test_emc_ratios_equal_an_independent_recomputation(output):
     scenario = fj.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
     drive = fj.rigid_drive(scenario, constants)
     run = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))
-    recorded = run(constants, drive, no_control).recorded
+    return params, constants, trajectory, scenario, run(constants, drive, no_control).recorded
+
+
+def test_emc_ratios_equal_an_independent_recomputation(output):
+    """c_ij = (E_ij / E_i1)(ω_i1 / ω_ij), E = mean(ω² q̂² + q̂̇²), q̂ = W_s λ_s A_s q from
+    the recorded q of an uncontrolled rollout, W_s = pinv(A_s[:, :3]) / λ_s (NumPy)."""
+    _, payload, rows = output
+    config = payload["config"]
+    params, constants, trajectory, scenario, recorded = _uncontrolled_circle(config)
     q, q_dot = np.asarray(recorded.q), np.asarray(recorded.q_dot)  # (N, 3, r)
     a_s = np.asarray(constants.sensor_matrix)  # (3, m, r)
     lam_s = np.asarray(constants.sensor_constant)  # (3,)
@@ -168,15 +174,8 @@ def test_deflection_rows_read_the_three_quarter_point(output):
 
     _, payload, rows = output
     config = payload["config"]
-    params = fj.PlantParams()
-    constants = fj.model_constants(params)
-    trajectory = fj.PaperCircle(
-        n_rev=config["n_rev"], t_ramp=config["t_ramp_s"], rest=config["rest_s"]
-    )
-    scenario = fj.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
-    drive = fj.rigid_drive(scenario, constants)
-    run = jax.jit(rollout, static_argnames=("controller", "record", "unroll"))
-    q = np.asarray(run(constants, drive, no_control).recorded.q)  # (N, 3, r)
+    params, constants, trajectory, scenario, recorded = _uncontrolled_circle(config)
+    q = np.asarray(recorded.q)  # (N, 3, r)
     link = params.link
     theta = pinned_free_roots(q.shape[-1])
     probe, tip = mode_shape(theta, [0.75 * link.length, link.length], link.mass, link.length)
