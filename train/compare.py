@@ -92,7 +92,7 @@ def run(
 
     from tqdm import tqdm
 
-    total = 2 * len(lambdas) + len(tuned) + sum(len(seeds) for seeds in extra.values())
+    total = 2 * len(lambdas) + len(families.FF_SCALES) + len(tuned) + sum(len(seeds) for seeds in extra.values())
     bar = tqdm(total=total, desc="fronts", unit="candidate", file=sys.stderr, leave=False)
     shown = log
     log = lambda text: bar.write(text, file=sys.stderr)  # noqa: E731  (lines above the bar)
@@ -112,6 +112,11 @@ def run(
             lambda lam, f=family: score(families.lambda_candidate(suite, f, lam), f"{f}@{lam:g}"),
             bounds, log=log,
         ))  # fmt: skip
+    ff_emc = families.feedforward_family(suite)
+    sweeps.append(fronts.sweep(
+        "ff_emc", "ff_scale", families.FF_SCALES,
+        lambda k: score(ff_emc(k), f"ff_emc@{k:g}"), bounds, log=log,
+    ))  # fmt: skip
     if tuned:
         sweeps.append(fronts.sweep(
             "tuned_emc", "effort", sorted(tuned, reverse=True),

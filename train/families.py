@@ -4,6 +4,8 @@
   1e−6, half a decade apart, swept from the least voltage down to the first λ at which a
   member diverges, `train.fronts.sweep`). paper EMC's ratios come from the uncontrolled
   paper circle at the suite's conditions, as for the paper's λ.
+- `ff_emc` over the feedforward's scale κ (`FF_SCALES`, 0.01 … 1): κ × the model-based
+  canceller from the member's planned motion (P = 0) plus paper EMC at the paper's λ.
 - `tuned_emc` over the objective's effort weight (`TUNING_EFFORTS`): EMC tuned by
   gradient descent through whole trajectories (`train.benchmark.tune_emc`) with the
   objective's `effort` set to each value, from paper EMC's gains. The tuned gains are a
@@ -32,7 +34,9 @@ import numpy as np
 from train.files import write_json
 
 __all__ = [
+    "FF_SCALES",
     "LAMBDAS",
+    "feedforward_family",
     "TUNING_EFFORTS",
     "lambda_candidate",
     "load_tuned",
@@ -41,6 +45,7 @@ __all__ = [
 ]
 
 LAMBDAS = tuple(float(x) for x in np.logspace(1.0, -6.0, 15))
+FF_SCALES = tuple(float(x) for x in np.logspace(-2.0, 0.0, 9))  # ff_emc's κ, least first
 TUNING_EFFORTS = (0.1, 100.0, 1000.0, 10000.0)  # the first is the objective's default
 
 
@@ -66,6 +71,46 @@ def lambda_candidate(suite: Any, family: str, weighting: float) -> Any:
     else:
         raise ValueError(f"no λ family {family!r}; choose 'paper_emc' or 'imsc'")
     return Classical(modal_feedback, gains, gains.init_state())
+
+
+def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
+    """`ff_emc` at scale κ: κ × the model-based canceller of modes 1 … `r_ff`
+    (`flexjax.control.feedforward`, from each member's planned motion and the nominal
+    plant, P = 0; κ scales its synthesizer, so its voltages) plus paper EMC's feedback at
+    the paper's λ; returns κ → the `train.harness.Classical`. κ = 1 cancels the modelled
+    forcing; smaller κ spend less voltage, which traces the family's front. The members'
+    plans are built once per set."""
+    import jax
+
+    import flexjax as fj
+    from flexjax.control import feedforward_params, modal_feedback, with_feedback
+    from flexjax.presets import SIMULATION_WEIGHTING
+
+    feedback = lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
+    plans: dict[str, Any] = {}
+
+    def plan(s: Any) -> Any:
+        if s.name not in plans:
+            p = suite.params
+            ff = [feedforward_params(suite.nominal, fj.sample_motion(t, p.geometry, p.dt, p.substeps), r_ff)
+                  for t in s.trajectories]  # fmt: skip
+            plans[s.name] = jax.tree.map(lambda *x: jnp.stack(x), *ff)
+        return plans[s.name]
+
+    def candidate(scale: float) -> Any:
+        def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
+            ff = plan(s)
+            ff = ff.replace(synthesizer=scale * ff.synthesizer)
+            fb_params, fb_state = jax.tree.map(
+                lambda x: jnp.broadcast_to(x, (s.size, *jnp.shape(x))),
+                (feedback.params, feedback.state),
+            )
+            return (ff, fb_params), (jnp.zeros(s.size, jnp.int32), fb_state)
+
+        return dataclasses.replace(feedback, controller=with_feedback(modal_feedback),
+                                   params=None, state=None, member_inputs=member_inputs)  # fmt: skip
+
+    return candidate
 
 
 def tuned_path(version: str) -> Path:

@@ -342,6 +342,10 @@ class Classical:
     state: Any = None
     privileged: bool = False
     voltage_limit: VoltageLimit = None
+    # Parameters and initial state that depend on the member (a feedforward reads the
+    # member's planned motion): `member_inputs(suite, s)` returns them with a leading
+    # member axis (B, ...) on every leaf, replacing `params` and `state`.
+    member_inputs: Callable[[Suite, MemberSet], tuple[Any, Any]] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -455,9 +459,14 @@ def _pad(tree: Any, axes: Any, size: int, multiple: int) -> Any:
     return jax.tree.map(pad, axes, tree, is_leaf=lambda x: x is None)
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "weights", "mesh"))
-def _classical(controller, weights, constants, drive, params, state, initial, noise, mesh=None):
+@functools.partial(jax.jit, static_argnames=("controller", "weights", "mesh", "per_member"))
+def _classical(
+    controller, weights, constants, drive, params, state, initial, noise, mesh=None,
+    per_member=False,
+):  # fmt: skip
     in_axes = {"constants": _member_axes(constants), "drive": 0}
+    if per_member:
+        in_axes["controller_params"] = in_axes["controller_state"] = 0
     if initial is not None:
         in_axes["initial_state"] = 0
     if noise is not None:
@@ -487,15 +496,19 @@ def run_classical(
     if sigma > 0:
         sigmas = jnp.full((s.size,), sigma, constants.omega.dtype)
         noise = SensorNoise(sigma=sigmas, key=noise_keys(s))
-    inputs = (constants, suite.drives[name], s.initial_state, noise)
-    if mesh is not None:
-        axes = (_member_axes(constants), 0, 0, 0)  # the members' leaves: whole shards
+    per_member = candidate.member_inputs is not None
+    params, state = (candidate.member_inputs(suite, s) if per_member
+                     else (candidate.params, candidate.state))  # fmt: skip
+    inputs = (constants, suite.drives[name], s.initial_state, noise, params, state)
+    if mesh is not None:  # the members' leaves: whole shards
+        axes = (_member_axes(constants), 0, 0, 0, 0 if per_member else None,
+                0 if per_member else None)  # fmt: skip
         inputs = _pad(inputs, axes, s.size, mesh.devices.size)
-    constants, drive, initial, noise = inputs
+    constants, drive, initial, noise, params, state = inputs
     weights = suite.config.weights
     recorded = _classical(
-        candidate.controller, weights.vibration_only(), constants, drive, candidate.params,
-        candidate.state, initial, noise, mesh=mesh,
+        candidate.controller, weights.vibration_only(), constants, drive, params, state,
+        initial, noise, mesh=mesh, per_member=per_member,
     )  # fmt: skip
     q, q_dot, v_cmd, v_act, cost = (np.asarray(x)[: s.size] for x in recorded)
     limits = np.asarray(constants.v_saturation)

@@ -60,7 +60,7 @@ def test_quick_benchmark_writes_every_output(run):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     fronts = list(csv.DictReader((out / "fronts.csv").open()))
     sets = {"paper_circle", "random_smooth", "point_to_point", "perturbed"}
-    for family in ("paper_emc", "imsc", "tuned_emc", "ppo"):
+    for family in ("paper_emc", "imsc", "ff_emc", "tuned_emc", "ppo"):
         assert {r["set"] for r in fronts if r["controller"] == family} == sets, family
     lambdas = [float(r["knob"]) for r in fronts if r["controller"] == "paper_emc"]
     assert len(set(lambdas)) >= 5  # a λ sweep, not one point

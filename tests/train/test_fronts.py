@@ -162,3 +162,34 @@ def test_envelope_interpolation_and_paired_differences():
     mean, low, high = fronts.paired_difference(better, [a, c])
     assert mean == pytest.approx(-0.1, rel=1e-6) and high < 0
     assert fronts.at_budget(env, 10.0) == (pytest.approx(0.4), 1.0)  # read at its end
+
+
+def test_feedforward_runs_per_member_as_an_independent_rollout(small):
+    """ff_emc through the harness (per-member plans, `Classical.member_inputs`) equals, on
+    member 1, `flexjax.rollout` of with_feedback(modal_feedback) built by hand from that
+    member's own planned motion, with its noise key; and it stays above the floor."""
+    import flexjax as fj
+    from flexjax.control import feedforward_params, modal_feedback, with_feedback
+    from flexjax.loop import SensorNoise
+    from flexjax.presets import SIMULATION_WEIGHTING
+    from train import harness as H
+
+    suite, base, bounds = small
+    candidate = families.feedforward_family(suite)(0.5)
+    records = H.run_classical(suite, "point_to_point", candidate)
+    s = suite.set("point_to_point")
+    p = suite.params
+    motion = fj.sample_motion(s.trajectories[1], p.geometry, p.dt, p.substeps)
+    ff = feedforward_params(suite.nominal, motion, 3)
+    ff = ff.replace(synthesizer=0.5 * ff.synthesizer)
+    emc = families.lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
+    drive = jax.tree.map(lambda x: x[1], suite.drives["point_to_point"])
+    noise = SensorNoise(sigma=np.asarray(suite.config.sensor_noise), key=H.noise_keys(s)[1])
+    direct = fj.rollout(
+        s.member(1), drive, with_feedback(modal_feedback), (ff, emc.params),
+        (np.zeros((), np.int32), emc.state), noise=noise,
+    ).recorded  # fmt: skip
+    np.testing.assert_allclose(records.v_act[1], direct.v_act, rtol=1e-9, atol=1e-12)
+    assert np.abs(direct.v_act).max() > 0.01  # the feedforward acts
+    runs = evaluate(suite, {"ff": candidate}, reference=base).runs["ff"]
+    assert compare.check_above_floor(runs, bounds, "ff_emc") == 2
