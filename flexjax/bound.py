@@ -131,6 +131,7 @@ __all__ = [
     "bound_set",
     "member_key",
     "quadratic",
+    "period_maps",
     "replay_loss_vib",
     "set_efforts",
     "set_floor",
@@ -192,9 +193,12 @@ def _full_to_links(v: np.ndarray) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("weights",))
-def _period_maps(constants: ModelConstants, drive: Drive, q0: Array, v0: Array, weights):
+def period_maps(
+    constants: ModelConstants, drive: Drive, q0: Array, v0: Array, weights: ObjectiveWeights
+) -> tuple[Array, Array, Array, Array]:
     """Per link and period, the exact affine state map and quadratic cost of one control
-    period of `control_step` about the uncontrolled trajectory (module docstring, 1.).
+    period of `control_step` about the uncontrolled trajectory (module docstring, 1.), from
+    the state (q0, v0) (3, r) each; also the discrete model of `flexjax.control.lqg`.
 
     Returns arrays with leading axes (N_c, 3): jac (2r, 2r + m), cost (), grad (2r + m),
     hess (2r + m, 2r + m)."""
@@ -626,7 +630,7 @@ def quadratic(
     state = PlantState.zeros(constants) if initial_state is None else initial_state
     r = constants.omega.shape[-1]
     m = constants.actuator_matrix.shape[-2]
-    jac, cost, grad, hess = _period_maps(
+    jac, cost, grad, hess = period_maps(
         constants, drive, jnp.asarray(state.q), jnp.asarray(state.q_dot), weights.vibration_only()
     )
     hessian, gradient, constant = _assemble(jac, cost, grad, hess, r, m)

@@ -23,6 +23,7 @@ from flexjax.control.feedforward import (
     feedforward_params,
     with_feedback,
 )
+from flexjax.control.lqg import LQG, LQGState, lqg, lqg_model, lqg_params
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import (
     ModalGains,
@@ -39,6 +40,8 @@ from flexjax.control.ppf import PPF, ppf
 __all__ = [
     "DelayState",
     "Feedforward",
+    "LQG",
+    "LQGState",
     "ModalGains",
     "OnlineEMC",
     "PPF",
@@ -54,6 +57,9 @@ __all__ = [
     "feedforward_params",
     "imsc_gains",
     "lowpass_coefficient",
+    "lqg",
+    "lqg_model",
+    "lqg_params",
     "lqr_gains",
     "modal_coordinates",
     "modal_energies",
