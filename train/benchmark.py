@@ -75,31 +75,20 @@ TUNING_SEED = 0  # of the sampler's train and validation splits (the harness dra
 
 def classical_candidates(suite: Any) -> dict[str, Any]:
     """none, IMSC, paper EMC ("estimated" velocity) and paper EMC with ideal velocity
-    (privileged) at the suite's control period, modes and velocity filter."""
-    import flexjax as fj
-    from flexjax.control import modal_feedback, no_control
-    from flexjax.control.emc import imsc_gains
-    from flexjax.presets import SIMULATION_WEIGHTING, paper_simulation_emc
+    (privileged) at the paper's λ and the suite's control period, modes and velocity
+    filter (`train.families.lambda_family`, the fronts' own families)."""
+    from flexjax.control import no_control
+    from flexjax.presets import SIMULATION_WEIGHTING
+    from train.families import lambda_family
     from train.harness import Classical
-
-    c = suite.nominal
-    r_ctrl = suite.config.controlled_modes(c)
-    cutoff = suite.config.velocity_cutoff_hz()
-    params = suite.params
-    motion = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
-    drive = fj.rigid_drive(motion, c)
-    emc, _ = paper_simulation_emc(c, drive, r_ctrl, SIMULATION_WEIGHTING, "estimated", cutoff)
-    emc_ideal, _ = paper_simulation_emc(c, drive, r_ctrl, SIMULATION_WEIGHTING, "ideal", cutoff)
-    imsc = imsc_gains(c, r_ctrl, SIMULATION_WEIGHTING, "estimated", cutoff)
-
-    def modal(gains, privileged=False):
-        return Classical(modal_feedback, gains, gains.init_state(), privileged=privileged)
 
     return {
         "none": Classical(no_control),
-        "imsc": modal(imsc),
-        "paper_emc": modal(emc),
-        "paper_emc_ideal": modal(emc_ideal, privileged=True),
+        "imsc": lambda_family(suite, "imsc")(SIMULATION_WEIGHTING),
+        "paper_emc": lambda_family(suite, "paper_emc")(SIMULATION_WEIGHTING),
+        "paper_emc_ideal": lambda_family(suite, "paper_emc", "ideal", privileged=True)(
+            SIMULATION_WEIGHTING
+        ),
     }
 
 
@@ -280,9 +269,6 @@ def winners(table: Mapping[str, Mapping[str, Any]], exclude: set[str]) -> dict[s
 
 
 # --------------------------------------------------------------------------- output
-
-
-_atomic_write = write_text
 
 
 def _save_figure(fig: Any, path: Path) -> None:
@@ -605,9 +591,9 @@ def main(argv: list[str] | None = None) -> int:
         f"paper EMC's peak voltage on that member. Command: "
         f"`{' '.join(['python -m train.benchmark', *(argv if argv is not None else sys.argv[1:])])}`."
     )
-    _atomic_write(out / "table.md", header + "\n\n" + markdown_table(table, privileged) + "\n")
-    _atomic_write(out / "table.csv", csv_text(table, privileged))
-    _atomic_write(out / "table_perturbed.csv", csv_text(perturbed, privileged))
+    write_text(out / "table.md", header + "\n\n" + markdown_table(table, privileged) + "\n")
+    write_text(out / "table.csv", csv_text(table, privileged))
+    write_text(out / "table_perturbed.csv", csv_text(perturbed, privileged))
     rl_names = list(policies)
     report = report_text(table, perturbed, privileged, rl_names, header)
     report += "\n## Loss per set\n\n| controller | " + " | ".join(per_set) + " |\n"
@@ -628,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
     if comparison is not None:
         report += "\n" + compare.report_section(comparison, set_names)
         saver = None if args.no_plots else _save_figure
-        written = compare.write_outputs(out, comparison, set_names, _atomic_write, saver)
+        written = compare.write_outputs(out, comparison, set_names, write_text, saver)
         if not args.no_plots:
             report += f"\n![fronts]({written[-1].name})\n"
     if studied is not None:
@@ -643,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
         shown += [best_rl] if best_rl else []
         plots = _plots(out, suite, evaluation, table, shown)
         report += "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in plots) + "\n"
-    _atomic_write(out / "report.md", report)
+    write_text(out / "report.md", report)
     results = {
         "command": "python -m train.benchmark "
         + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -663,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
         "agents_trained_here": trained_here,
         "seconds": time.perf_counter() - start,
     }
-    _atomic_write(out / "results.json", json.dumps(_json_ready(results), indent=1) + "\n")
+    write_text(out / "results.json", json.dumps(_json_ready(results), indent=1) + "\n")
     print(header + "\n\n" + markdown_table(table, privileged))
     print(f"\nreport → {out / 'report.md'}; runtime {time.perf_counter() - start:.0f} s")
     return 0

@@ -92,7 +92,12 @@ def run(
 
     from tqdm import tqdm
 
-    total = 2 * len(lambdas) + len(families.FF_SCALES) + len(tuned) + sum(len(seeds) for seeds in extra.values())
+    total = (
+        2 * len(lambdas)
+        + len(families.FF_SCALES)
+        + len(tuned)
+        + sum(len(seeds) for seeds in extra.values())
+    )
     bar = tqdm(total=total, desc="fronts", unit="candidate", file=sys.stderr, leave=False)
     shown = log
     log = lambda text: bar.write(text, file=sys.stderr)  # noqa: E731  (lines above the bar)
@@ -107,10 +112,10 @@ def run(
     shown(f"sweeping the families ({total} candidates at most) ...")
     sweeps = []
     for family in ("paper_emc", "imsc"):
+        make = families.lambda_family(suite, family)
         sweeps.append(fronts.sweep(
             family, "lambda", lambdas,
-            lambda lam, f=family: score(families.lambda_candidate(suite, f, lam), f"{f}@{lam:g}"),
-            bounds, log=log,
+            lambda lam, f=family, make=make: score(make(lam), f"{f}@{lam:g}"), bounds, log=log,
         ))  # fmt: skip
     ff_emc = families.feedforward_family(suite)
     sweeps.append(fronts.sweep(

@@ -39,6 +39,7 @@ __all__ = [
     "feedforward_family",
     "TUNING_EFFORTS",
     "lambda_candidate",
+    "lambda_family",
     "load_tuned",
     "tuned_candidates",
     "tuned_path",
@@ -49,28 +50,48 @@ FF_SCALES = tuple(float(x) for x in np.logspace(-2.0, 0.0, 9))  # ff_emc's κ, l
 TUNING_EFFORTS = (0.1, 100.0, 1000.0, 10000.0)  # the first is the objective's default
 
 
-def lambda_candidate(suite: Any, family: str, weighting: float) -> Any:
-    """The `train.harness.Classical` of `family` ("paper_emc" or "imsc") at λ, with the
-    suite's modes, "estimated" velocity and filter cutoff."""
+def lambda_family(
+    suite: Any, family: str, velocity: str = "estimated", privileged: bool = False
+) -> Callable[[float], Any]:
+    """λ → the `train.harness.Classical` of `family` ("paper_emc" or "imsc") with the
+    suite's modes, `velocity` ("estimated", or the privileged "ideal") and filter cutoff.
+    paper EMC's ratios (eq. 22, from the uncontrolled paper circle at the suite's
+    conditions; `flexjax.presets.paper_simulation_emc`) do not depend on λ: they are
+    computed once, here."""
     import flexjax as fj
     from flexjax.control import modal_feedback
-    from flexjax.control.emc import imsc_gains
-    from flexjax.presets import paper_simulation_emc
+    from flexjax.control.emc import emc_gains, emc_ratios, imsc_gains
+    from flexjax.presets import uncontrolled_energies
     from train.harness import Classical
 
     c = suite.nominal
     r_ctrl = suite.config.controlled_modes(c)
     cutoff = suite.config.velocity_cutoff_hz()
     if family == "imsc":
-        gains = imsc_gains(c, r_ctrl, weighting, "estimated", cutoff)
+
+        def gains(weighting: float) -> Any:
+            return imsc_gains(c, r_ctrl, weighting, velocity, cutoff)
     elif family == "paper_emc":
-        params = suite.params
-        motion = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
-        drive = fj.rigid_drive(motion, c)
-        gains, _ = paper_simulation_emc(c, drive, r_ctrl, weighting, "estimated", cutoff)
+        p = suite.params
+        motion = fj.sample_motion(fj.PaperCircle(), p.geometry, p.dt, p.substeps)
+        ratios = emc_ratios(uncontrolled_energies(c, fj.rigid_drive(motion, c), r_ctrl),
+                            c.omega[:, :r_ctrl])  # fmt: skip
+
+        def gains(weighting: float) -> Any:
+            return emc_gains(c, ratios, weighting=weighting, velocity=velocity, cutoff_hz=cutoff)
     else:
         raise ValueError(f"no λ family {family!r}; choose 'paper_emc' or 'imsc'")
-    return Classical(modal_feedback, gains, gains.init_state())
+
+    def candidate(weighting: float) -> Any:
+        g = gains(weighting)
+        return Classical(modal_feedback, g, g.init_state(), privileged=privileged)
+
+    return candidate
+
+
+def lambda_candidate(suite: Any, family: str, weighting: float) -> Any:
+    """`lambda_family(suite, family)` at λ = `weighting` ("estimated" velocity)."""
+    return lambda_family(suite, family)(weighting)
 
 
 def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:

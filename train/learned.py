@@ -37,7 +37,7 @@ def seed_dirs(root: Path, algo: str) -> list[Path]:
     base = root / algo
     seeds = sorted(
         (p for p in base.glob("seed*") if (p / "model.zip").is_file()),
-        key=lambda p: int(p.name[4:]) if p.name[4:].isdigit() else p.name,
+        key=lambda p: (0, int(p.name[4:]), "") if p.name[4:].isdigit() else (1, 0, p.name),
     )
     if seeds:
         return seeds

@@ -268,7 +268,7 @@ def _callbacks(
             self.best_timestep = int(self.model.num_timesteps)
             stats = self.model.get_vec_normalize_env()
             if stats is not None:
-                _atomic(out / "best_vecnormalize.pkl", stats.save)
+                atomic_write(out / "best_vecnormalize.pkl", stats.save)
             return True
 
     class Checkpoints(CheckpointCallback):
@@ -387,12 +387,9 @@ class _Linear:
 # -------------------------------------------------------------------------------- helpers
 
 
-_atomic = atomic_write
-
-
 def _write_json(path: Path, payload: dict[str, Any]) -> None:
     text = json.dumps(payload, indent=2, sort_keys=False, default=_jsonable) + "\n"
-    _atomic(path, lambda tmp: Path(tmp).write_text(text))
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
 def _jsonable(value: Any) -> Any:
@@ -634,9 +631,9 @@ def train(
     trained = int(model.num_timesteps) - done
 
     _save_model(model, out / "model.zip")
-    _atomic(out / "vecnormalize.pkl", train_env.save)
+    atomic_write(out / "vecnormalize.pkl", train_env.save)
     if algo != "ppo":
-        _atomic(out / "replay_buffer.pkl", lambda tmp: _save_replay(model, tmp))
+        atomic_write(out / "replay_buffer.pkl", lambda tmp: _save_replay(model, tmp))
 
     # Final held-out score with the final statistics, and no control on the same episodes.
     sync_envs_normalization(train_env, eval_env)
@@ -646,7 +643,7 @@ def train(
     best, best_step = evaluation.best_mean_reward, best_stats.best_timestep
     if not (out / "best_model.zip").exists() or float(np.mean(final)) > best:
         _save_model(model, out / "best_model.zip")
-        _atomic(out / "best_vecnormalize.pkl", train_env.save)
+        atomic_write(out / "best_vecnormalize.pkl", train_env.save)
         best, best_step = float(np.mean(final)), int(model.num_timesteps)
     elif best_step is None:  # the best evaluation came from before the resume
         best_step = previous.get("best_timestep")
