@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.types import EnvParams, ScenarioPool
+from envs.types import MAX_PREVIEW, EnvParams, ScenarioPool
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.drive import node_forcing, rigid_drive, sample_motion
 from flexjax.geometry import HOME_POSE
@@ -106,6 +106,10 @@ class EnvConfig:
       `RANDOMIZABLE` (`flexjax.randomize.PlantSpread`'s fields, e.g. {"frequency": 0.05}).
     - `reward_weights`: `flexjax.objective.ObjectiveWeights` (or a dict of its fields).
     - `history`: sensor samples in the observation (current and history − 1 past).
+    - `preview`: future samples of the planned motion in the observation (MODEL.md §6's
+      P, 0 … `MAX_PREVIEW`): the commanded slider accelerations ρ̈ of samples n + 1 … n +
+      preview, scaled as the current ρ̈ (`envs.types.observation_layout`, "preview").
+      0 (the default) leaves the `-v1` observation as it was.
     """
 
     links: tuple[int, ...] = (0, 1, 2)
@@ -123,6 +127,7 @@ class EnvConfig:
     randomize: Mapping[str, float] | None = None
     reward_weights: Any = None
     history: int = 3
+    preview: int = 0
 
     def __post_init__(self) -> None:
         links = tuple(self.links)
@@ -141,6 +146,17 @@ class EnvConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ValueError(f"{name} must be an integer ≥ 1, got {value!r}")
+        preview = self.preview
+        if (
+            not isinstance(preview, (int, np.integer))
+            or isinstance(preview, bool)
+            or not 0 <= preview <= MAX_PREVIEW
+        ):
+            raise ValueError(
+                f"preview must be an integer in 0 … {MAX_PREVIEW} (future samples of the "
+                f"commanded accelerations in the observation), got {preview!r}"
+            )
+        object.__setattr__(self, "preview", int(preview))
         if not isinstance(self.scenario_seed, (int, np.integer)):
             raise ValueError(f"scenario_seed must be an integer, got {self.scenario_seed!r}")
         if self.scenario_split not in SPLITS:
@@ -246,6 +262,7 @@ class EnvConfig:
             history=self.history,
             rest_s=rest_s,
             noisy=self.sensor_noise > 0,
+            preview=self.preview,
         )
         return params, trajectories
 

@@ -6,10 +6,11 @@ Registered as `flexjax/FlexPPM-v1` (three links, all nine PZT pairs) and
 kept on the device between steps.
 
 Spaces
-    observation: float32 (H·L·m + 5,), see `envs.types.observation_layout`: sensor
+    observation: float32 (H·L·m + 5 + 3P,), see `envs.types.observation_layout`: sensor
     voltages of the current and H − 1 past samples / 10 V, the trajectory phase
-    (progress, moving flag) and the commanded slider accelerations / 10 m/s²; bounded
-    (sensor and acceleration channels clipped to ±100, like an ADC's range).
+    (progress, moving flag) and the commanded slider accelerations / 10 m/s², then with
+    `preview=P` > 0 (default 0) those of the next P samples; bounded (sensor and
+    acceleration channels clipped to ±100, like an ADC's range).
     action: float32 (L·m,) in [−1, 1]; actuator voltage = action × `action_scale`
     (default 20 V, at most `saturation`). Entries outside [−1, 1] are clipped to it, so
     no voltage exceeds `action_scale`; NaN or ±inf entries raise ValueError.

@@ -30,6 +30,7 @@ from jax import Array
 from envs.config import RANDOMIZABLE, SCENARIOS, EnvConfig, build_pool, select_links
 from envs.types import (
     ACCEL_SCALE,
+    MAX_PREVIEW,
     OBS_BOUND,
     SENSOR_SCALE_V,
     EnvParams,
@@ -47,6 +48,7 @@ __all__ = [
     "ACCEL_SCALE",
     "DIVERGENCE_CODES",
     "INFO_KEYS",
+    "MAX_PREVIEW",
     "OBS_BOUND",
     "RANDOMIZABLE",
     "SCENARIOS",
@@ -90,9 +92,16 @@ def episode_plant(state: EnvState, params: EnvParams) -> Plant:
 
 
 def observation(
-    params: EnvParams, sensors: Array, step_index: Array, since_stop: Array, rho_dd: Array
+    params: EnvParams,
+    sensors: Array,
+    step_index: Array,
+    since_stop: Array,
+    rho_dd: Array,
+    preview: Array | None = None,
 ) -> Array:
-    """The float32 observation (n_obs,) of `observation_layout`."""
+    """The float32 observation (n_obs,) of `observation_layout`. `preview`: the ρ̈ of
+    samples n + 1 … n + P_v, (P_v, 3) m/s² (`ScenarioPool.preview`), needed where
+    `params.preview` = P_v > 0 and ignored otherwise."""
     dtype = sensors.dtype
     progress = jnp.clip(step_index.astype(dtype) / params.n_steps, 0.0, 1.0)
     moving = (since_stop < 0).astype(dtype)
@@ -101,11 +110,28 @@ def observation(
         jnp.stack([progress, moving]),
         _bounded(rho_dd / ACCEL_SCALE),
     ]
+    if params.preview > 0:
+        shape = (params.preview, 3)
+        if preview is None or jnp.shape(preview) != shape:
+            got = None if preview is None else jnp.shape(preview)
+            raise ValueError(f"preview must have shape {shape} (params.preview), got {got}")
+        parts.append(_bounded(jnp.reshape(preview, -1) / ACCEL_SCALE))
     return jnp.concatenate(parts).astype(jnp.float32)
 
 
+def _observe(
+    params: EnvParams, sensors: Array, scenario: Array, step_index: Array, since_stop: Array
+) -> Array:
+    """The observation of sample `step_index` of trajectory `scenario` (reset and step)."""
+    pool = params.pool
+    rho_dd = pool.rho_dd[scenario, step_index]
+    ahead = pool.preview(scenario, step_index, params.preview) if params.preview else None
+    return observation(params, sensors, step_index, since_stop, rho_dd, ahead)
+
+
 def observation_bounds(params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
-    """Low and high bounds (float32) of the observation."""
+    """Low and high bounds (float32) of the observation: ±`OBS_BOUND` for "sensors",
+    "accel" and "preview" (where present), [0, 1] for "phase"."""
     layout = observation_layout(params)
     low = np.full(params.n_obs, -OBS_BOUND, np.float32)
     high = np.full(params.n_obs, OBS_BOUND, np.float32)
@@ -177,7 +203,7 @@ def reset(
     plant = episode_plant(state, params)
     v0 = _sensors(params, plant, state.plant_state, jax.random.fold_in(k_episode, 0))
     sensors = state.sensors.astype(v0.dtype).at[0].set(v0)
-    obs = observation(params, sensors, state.step, pool.since_stop[index, 0], pool.rho_dd[index, 0])
+    obs = _observe(params, sensors, index, state.step, pool.since_stop[index, 0])
     return obs, state.replace(sensors=sensors)
 
 
@@ -213,8 +239,7 @@ def step(
     sensors = jnp.concatenate([_sensors(params, plant, new, key)[None], state.sensors[:-1]])
     next_step = state.step + 1
     since_stop = params.pool.since_stop[state.scenario, next_step]
-    rho_dd = params.pool.rho_dd[state.scenario, next_step]
-    obs = observation(params, sensors, next_step, since_stop, rho_dd)
+    obs = _observe(params, sensors, state.scenario, next_step, since_stop)
     w_max, code = divergence(plant, new)
     terminated = code > 0
     truncated = (next_step >= params.max_steps) & ~terminated

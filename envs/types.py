@@ -3,7 +3,8 @@
 
 Shapes: L simulated links (3, or 1 for FlexPPMLink1-v1), r modes, m patches per link,
 H sensor samples in the observation, P trajectories in the pool, N_c env steps per
-episode, k plant steps per env step, K quadrature nodes per plant step.
+episode, k plant steps per env step, K quadrature nodes per plant step; `preview` future
+samples of ρ̈ in the observation (MODEL.md §6 calls this horizon P; it is not the pool's).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
@@ -22,6 +24,7 @@ from flexjax.randomize import DRAWN_LEAVES, PlantSpread, draw
 
 __all__ = [
     "ACCEL_SCALE",
+    "MAX_PREVIEW",
     "OBS_BOUND",
     "SENSOR_SCALE_V",
     "EnvParams",
@@ -34,6 +37,7 @@ __all__ = [
 SENSOR_SCALE_V = 10.0  # observation = V_s / 10 V (uncontrolled paper circle: peak ≈ 1.6)
 ACCEL_SCALE = 10.0  # observation = ρ̈ / 10 m/s² (paper circle ≈ 1.2, random smooth ≲ 3)
 OBS_BOUND = 100.0  # sensor and acceleration channels are clipped to ±100 (an ADC's range)
+MAX_PREVIEW = 1000  # largest `preview` (future samples of ρ̈): 1 s ahead at the default 1 ms
 
 
 @pytree_dataclass
@@ -53,6 +57,14 @@ class ScenarioPool:
     @property
     def n_scenarios(self) -> int:
         return self.rho_dd.shape[0]
+
+    def preview(self, scenario: Array, step: Array, horizon: int) -> Array:
+        """ρ̈ of trajectory `scenario` at samples `step` + 1 … `step` + `horizon`,
+        (horizon, 3), m/s²: the observation's "preview". Samples past the end of the run
+        (N_c) repeat its last (the platform has stopped), as in `flexjax.drive.preview`."""
+        last = self.rho_dd.shape[1] - 1
+        rows = jnp.minimum(step + jnp.arange(1, horizon + 1, dtype=jnp.int32), last)
+        return self.rho_dd[scenario, rows]
 
     def forcing(
         self, plant: Plant, weights: ForcingWeights | None, scenario: Array, step: Array
@@ -116,6 +128,7 @@ class EnvParams:
     history: int = static_field(default=3)  # H, sensor samples in the observation
     rest_s: float = static_field(default=0.0)  # time from the stop to the end of the run, s
     noisy: bool = static_field(default=False)  # sensor noise on (noise_sigma > 0)
+    preview: int = static_field(default=0)  # future samples of ρ̈ in the observation
 
     @property
     def randomized(self) -> bool:
@@ -135,7 +148,7 @@ class EnvParams:
 
     @property
     def n_obs(self) -> int:
-        return self.history * self.n_actions + 2 + 3
+        return self.history * self.n_actions + 2 + 3 + 3 * self.preview
 
     @property
     def period(self) -> float:
@@ -162,11 +175,19 @@ def observation_layout(params: EnvParams) -> dict[str, slice]:
       (sample n, n − 1, …; samples before t = 0 read 0), clipped to ±`OBS_BOUND`;
     - "phase": (2,) progress n / N_c in [0, 1], and 1 while the platform moves, 0 at rest;
     - "accel": (3,) commanded slider accelerations ρ̈ / `ACCEL_SCALE` at sample n
-      (all three sliders), clipped to ±`OBS_BOUND`.
+      (all three sliders), clipped to ±`OBS_BOUND`;
+    - "preview" (only where `params.preview` = P_v > 0): (P_v, 3) the same at samples
+      n + 1 … n + P_v, sample-major (sample n + 1's three sliders first); samples past the
+      end of the run (N_c) repeat its last, as `flexjax.drive.preview` does.
+
+    With `preview` = 0 (the default) the layout is `-v1`'s: the first three entries only.
     """
     n_sensor = params.history * params.n_actions
-    return {
+    layout = {
         "sensors": slice(0, n_sensor),
         "phase": slice(n_sensor, n_sensor + 2),
         "accel": slice(n_sensor + 2, n_sensor + 5),
     }
+    if params.preview > 0:
+        layout["preview"] = slice(n_sensor + 5, n_sensor + 5 + 3 * params.preview)
+    return layout
