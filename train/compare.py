@@ -75,8 +75,11 @@ def run(
     tuning: dict[str, Any],
     lambdas: Sequence[float] = families.LAMBDAS,
     log: Callable[[str], None] = print,
+    lqg_efforts: Sequence[float] = families.LQG_EFFORTS,
 ) -> Comparison:
-    """The bound of every set, the λ sweeps of paper EMC and IMSC, tuned EMC at its
+    """The bound of every set, the λ sweeps of paper EMC and IMSC, the feedforward's κ
+    sweep, LQG with preview (P = 0 and 10) over its effort, the privileged replay of the
+    nominal bound and LQG with full preview over the set multiplier, tuned EMC at its
     efforts and one point per learned family of `extra` (name → its seeds' harness
     candidates, e.g. the RL agents: the point averages the seeds, `train.learned`), all
     scored against `evaluation`'s uncontrolled runs."""
@@ -95,6 +98,8 @@ def run(
     total = (
         2 * len(lambdas)
         + len(families.FF_SCALES)
+        + len(families.LQG_PREVIEWS) * len(lqg_efforts)
+        + 2 * len(families.PRIVILEGED_MULTIPLIERS)
         + len(tuned)
         + sum(len(seeds) for seeds in extra.values())
     )
@@ -122,6 +127,18 @@ def run(
         "ff_emc", "ff_scale", families.FF_SCALES,
         lambda k: score(ff_emc(k), f"ff_emc@{k:g}"), bounds, log=log,
     ))  # fmt: skip
+    for preview in families.LQG_PREVIEWS:
+        make = families.lqg_family(suite, preview)
+        name = f"lqg_p{preview}"
+        sweeps.append(fronts.sweep(
+            name, "effort", lqg_efforts,
+            lambda e, make=make, name=name: score(make(e), f"{name}@{e:g}"), bounds, log=log,
+        ))  # fmt: skip
+    for name, make in families.horizon_families(suite).items():  # privileged: the whole plan
+        sweeps.append(fronts.sweep(
+            name, "multiplier", families.PRIVILEGED_MULTIPLIERS,
+            lambda mu, make=make, name=name: score(make(mu), f"{name}@{mu:g}"), bounds, log=log,
+        ))  # fmt: skip
     if tuned:
         sweeps.append(fronts.sweep(
             "tuned_emc", "effort", sorted(tuned, reverse=True),
@@ -296,13 +313,15 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
                 )
         lines.append("")
     lines += learned_section(comparison, set_names)
-    lines += ["Where the λ sweeps stopped (λ from 10 down, half a decade apart):", ""]
+    lines += ["Where the sweeps stopped (λ from 10 down, half a decade apart; LQG's effort "
+              "e from 1e−2 down, half a decade apart):", ""]  # fmt: skip
     for s in comparison.sweeps:
-        if s.knob_name != "lambda":
+        if s.knob_name != "lambda" and not s.family.startswith("lqg"):
             continue
+        knob = "λ" if s.knob_name == "lambda" else "e"
         stop = ("no member diverged down to the grid's end" if s.first_diverged is None
-                else f"first diverged at λ = {s.first_diverged:.3g}")  # fmt: skip
-        lines.append(f"- {s.family}: last stable λ = {s.last_stable:.3g}; {stop}.")
+                else f"first diverged at {knob} = {s.first_diverged:.3g}")  # fmt: skip
+        lines.append(f"- {s.family}: last stable {knob} = {s.last_stable:.3g}; {stop}.")
     lines += ["", f"No run of any candidate scored below its member's floor "
               f"({comparison.checked_runs} runs checked)."]  # fmt: skip
     return "\n".join(lines) + "\n"

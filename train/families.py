@@ -36,11 +36,17 @@ from train.files import write_json
 __all__ = [
     "FF_SCALES",
     "LAMBDAS",
+    "LQG_EFFORTS",
+    "LQG_FORCE_NOISE",
+    "LQG_PREVIEWS",
+    "PRIVILEGED_MULTIPLIERS",
     "feedforward_family",
+    "horizon_families",
     "TUNING_EFFORTS",
     "lambda_candidate",
     "lambda_family",
     "load_tuned",
+    "lqg_family",
     "tuned_candidates",
     "tuned_path",
 ]
@@ -48,6 +54,14 @@ __all__ = [
 LAMBDAS = tuple(float(x) for x in np.logspace(1.0, -6.0, 15))
 FF_SCALES = tuple(float(x) for x in np.logspace(-2.0, 0.0, 9))  # ff_emc's κ, least first
 TUNING_EFFORTS = (0.1, 100.0, 1000.0, 10000.0)  # the first is the objective's default
+# The privileged families' set multiplier μ (per V², as the bound's floor), least voltage
+# first.
+PRIVILEGED_MULTIPLIERS = tuple(float(x) for x in np.logspace(-3.0, 2.0, 11))
+# LQG's effort e (1/V² per period and patch, the bound's unit), least voltage first, and
+# its filter's process noise σ_f, chosen on validation members by `train.lqg_design`.
+LQG_EFFORTS = tuple(float(x) for x in np.logspace(-2.0, -8.0, 13))
+LQG_PREVIEWS = (0, 10)  # the headline previews P (MODEL.md §7)
+LQG_FORCE_NOISE = 1e-4
 
 
 def lambda_family(
@@ -132,6 +146,135 @@ def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
                                    params=None, state=None, member_inputs=member_inputs)  # fmt: skip
 
     return candidate
+
+
+def lqg_family(
+    suite: Any, preview: int = 0, force_noise: float | None = None
+) -> Callable[[float], Any]:
+    """`lqg` with declared preview P = `preview` at effort e (1/V² per period and patch,
+    the bound's unit; one e for every member): the stationary LQG with preview of
+    `flexjax.control.lqg`, designed on the nominal plant for the suite's objective and
+    sensor noise, with process noise `force_noise` (None: `LQG_FORCE_NOISE`); its
+    feedforward reads each member's planned motion (samples n … n+P).
+    Returns e → the `train.harness.Classical`. The model (one compilation of the
+    kernel's period map) and the members' forcing are built once."""
+    import jax
+
+    import flexjax as fj
+    from flexjax.control.lqg import LQGState, lqg, lqg_gains, lqg_model, lqg_params
+    from train.harness import Classical
+
+    c, p = suite.nominal, suite.params
+    sensor_noise = max(float(suite.config.sensor_noise), 1e-4)  # the filter needs σ > 0
+    force_noise = LQG_FORCE_NOISE if force_noise is None else force_noise
+    model = lqg_model(c, None, suite.config.weights)
+    forcing: dict[str, Any] = {}
+
+    def plans(s: Any) -> Any:
+        if s.name not in forcing:
+            per = [lqg_params(c, fj.sample_motion(t, p.geometry, p.dt, p.substeps), 1.0,
+                              preview=preview, sensor_noise=sensor_noise, model=model)
+                   for t in s.trajectories]  # fmt: skip
+            forcing[s.name] = (jnp.stack([x.w for x in per]), jnp.stack([x.w_held for x in per]))
+        return forcing[s.name]
+
+    def candidate(effort: float) -> Any:
+        m_ff, k, kalman = lqg_gains(model, effort, preview, sensor_noise, force_noise)
+        dtype = c.omega.dtype
+        shared = lqg_params(c, None, effort, preview=preview, sensor_noise=sensor_noise,
+                            model=model)  # fmt: skip
+        shared = shared.replace(k=jnp.asarray(k, dtype), kalman=jnp.asarray(kalman, dtype),
+                                m_ff=jnp.asarray(m_ff, dtype))  # fmt: skip
+
+        def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
+            w, w_held = plans(s)
+            params = jax.tree.map(lambda x: jnp.broadcast_to(x, (s.size, *jnp.shape(x))), shared)
+            params = params.replace(w=w, w_held=w_held)
+            state = jax.tree.map(
+                lambda x: jnp.broadcast_to(x, (s.size, *jnp.shape(x))), shared.init_state()
+            )
+            assert isinstance(state, LQGState)
+            return params, state
+
+        return Classical(lqg, None, None, member_inputs=member_inputs)
+
+    return candidate
+
+
+def horizon_families(suite: Any) -> dict[str, Callable[[float], Any]]:
+    """The two privileged families on the whole known trajectory, designed on the nominal
+    plant (`flexjax.control.horizon`), at a set multiplier μ (per V², the bound's floor
+    unit: member i's effort e_i = μ · loss_vib_none,i / n_i of the nominal problem):
+
+    - "replay_emc": the nominal bound's voltages (the unconstrained optimum, open loop;
+      the amplifier clips it where it exceeds ±V_sat) plus paper EMC at the paper's λ;
+    - "lqg_full": the finite-horizon LQG with full preview (time-varying LQ gains, the
+      stationary Kalman filter of `lqg_family`), which on the nominal plant without noise
+      is the bound's optimum itself.
+
+    Returns name → (μ → `train.harness.Classical`, privileged). Each member's problem
+    (the kernel's period maps along its nominal drive) is built once per set."""
+    import jax
+
+    import flexjax as fj
+    from flexjax.control.horizon import (
+        horizon_gains,
+        horizon_lqg,
+        horizon_lqg_params,
+        horizon_problem,
+        replay,
+    )
+    from flexjax.control.lqg import lqg_model
+    from flexjax.presets import SIMULATION_WEIGHTING
+    from train.harness import Classical
+
+    c, p = suite.nominal, suite.params
+    weights = suite.config.weights
+    sensor_noise = max(float(suite.config.sensor_noise), 1e-4)
+    feedback = lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
+    model = lqg_model(c, None, weights)
+    problems: dict[str, list[Any]] = {}
+
+    def members(s: Any) -> list[Any]:
+        if s.name not in problems:
+            problems[s.name] = [
+                horizon_problem(c, fj.rigid_drive(fj.sample_motion(t, p.geometry, p.dt, p.substeps), c),
+                                None, weights)
+                for t in s.trajectories
+            ]  # fmt: skip
+        return problems[s.name]
+
+    def stack(trees: list[Any]) -> Any:
+        return jax.tree.map(lambda *x: jnp.stack(x), *trees)
+
+    def replay_candidate(multiplier: float) -> Any:
+        from flexjax.control.horizon import Replay, optimal_voltages
+
+        def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
+            volts = [optimal_voltages(q, q.effort(multiplier)) for q in members(s)]
+            fb = jax.tree.map(lambda x: jnp.broadcast_to(x, (s.size, *jnp.shape(x))),
+                              (feedback.params, feedback.state))  # fmt: skip
+            params = Replay(voltages=jnp.asarray(np.stack(volts), c.omega.dtype), feedback=fb[0])
+            return params, (jnp.zeros(s.size, jnp.int32), fb[1])
+
+        return Classical(replay, None, None, privileged=True, member_inputs=member_inputs)
+
+    def lqg_candidate(multiplier: float) -> Any:
+        def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
+            per = []
+            for q in members(s):
+                effort = q.effort(multiplier)
+                per.append(horizon_lqg_params(
+                    c, None, effort, weights=weights, sensor_noise=sensor_noise,
+                    force_noise=LQG_FORCE_NOISE, problem=q, gains=horizon_gains(q, effort),
+                    model=model,
+                ))  # fmt: skip
+            params = stack(per)
+            return params, stack([x.init_state() for x in per])
+
+        return Classical(horizon_lqg, None, None, privileged=True, member_inputs=member_inputs)
+
+    return {"replay_emc": replay_candidate, "lqg_full": lqg_candidate}
 
 
 def tuned_path(version: str) -> Path:

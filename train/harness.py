@@ -77,7 +77,13 @@ from flexjax.params import PlantParams
 from flexjax.plant import PlantState, patch_deflection, sensor_voltages
 from flexjax.randomize import DRAWN_LEAVES, PlantSpread, draw, draw_axes
 from flexjax.rollout import rollout_batch
-from flexjax.trajectories import PaperCircle, TrajectoryMix, sample_trajectories, trajectory_hash
+from flexjax.trajectories import (
+    SPLITS,
+    PaperCircle,
+    TrajectoryMix,
+    sample_trajectories,
+    trajectory_hash,
+)
 
 __all__ = [
     "SET_NAMES",
@@ -131,8 +137,14 @@ class HarnessConfig:
     point_to_point_s: tuple[float, float] = (0.2, 0.3)  # move time, rest
     seed: int = 0
     weights: ObjectiveWeights = ObjectiveWeights()
+    # The sampler's split the members are drawn from: "test" for the benchmark; a design
+    # choice (e.g. LQG's filter) is made on "validation" members, which have no paper
+    # circle (a test member only) and their own plant draws.
+    split: str = "test"
 
     def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
         for name in ("n_random_smooth", "n_point_to_point", "n_perturbed"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 0):
@@ -261,24 +273,28 @@ def _broadcast_plants(nominal: ModelConstants, n: int) -> ModelConstants:
 
 def member_trajectories(config: HarnessConfig = HarnessConfig(), dtype=None) -> dict[str, list]:
     """The trajectories of each set of `config` (set name → list, possibly empty): the
-    paper circle and draws of the sampler's "test" split with `config.seed`."""
+    paper circle (test split only) and draws of the sampler's `config.split` with
+    `config.seed`."""
     dtype = dtype or jnp.result_type(float)
     circle = PaperCircle()
+    split = config.split
     # Random smooth members share the paper circle's timing (motion 1.001 s, rest 0.3 s),
     # so that the perturbed set can mix both in one batch.
     smooth = sample_trajectories(
-        "test", config.seed, config.n_random_smooth, circle.duration,
+        split, config.seed, config.n_random_smooth, circle.duration,
         TrajectoryMix.only("random_smooth", rest_s=circle.rest), dtype=dtype,
     )  # fmt: skip
     move, rest = config.point_to_point_s
     p2p = sample_trajectories(
-        "test", config.seed, config.n_point_to_point, move + rest,
+        split, config.seed, config.n_point_to_point, move + rest,
         TrajectoryMix.only("point_to_point", rest_s=rest, p2p_move_s=(move, move)), dtype=dtype,
     )  # fmt: skip
-    perturbed = [circle, *smooth][: config.n_perturbed]
-    perturbed += [circle] * (config.n_perturbed - len(perturbed))
+    circles = [circle] if split == "test" else []
+    perturbed = [*circles, *smooth][: config.n_perturbed]
+    if circles:
+        perturbed += [circle] * (config.n_perturbed - len(perturbed))
     return {
-        "paper_circle": [circle],
+        "paper_circle": circles,
         "random_smooth": smooth,
         "point_to_point": p2p,
         "perturbed": perturbed,
@@ -297,6 +313,8 @@ def make_suite(config: HarnessConfig = HarnessConfig()) -> Suite:
     nominal = model_constants(params, dtype=dtype)
     trajectories = member_trajectories(config, dtype)
     plant_key = jax.random.fold_in(jax.random.key(config.seed), 2)
+    if config.split != "test":  # its own plant draws (the test set's stream is unchanged)
+        plant_key = jax.random.fold_in(plant_key, 1 + SPLITS.index(config.split))
     # fold_in per member, not split: a smaller suite (the quick profile) is then a prefix
     # of the default one, member for member (plant and noise), as the frozen set requires.
     plant_keys = _member_keys(plant_key, config.n_perturbed)

@@ -48,14 +48,16 @@ const, and the Bellman minimisation gives, with G = R + Bᵀ S B,
 
     V_n = −K x_n − G⁻¹ Bᵀ b_n,   b_n = S w_n + v_{n+1},   v_n = A_clᵀ b_n,
 
-so b_n = Σ_{k≥0} (A_clᵀ)^k S w_{n+k}. With a preview of P samples the sum is cut at
-k = P (exact when w = 0 beyond n + P, e.g. after the stop):
+so b_n = Σ_{k≥0} (A_clᵀ)^k S w_{n+k}. The sum is cut at the declared preview P (MODEL.md
+§6: at sample n the controller reads the commanded samples n … n+P):
 
-    u_ff,n = −Σ_{k=0}^{P} M_k w_{n+k},   M_k = G⁻¹ Bᵀ (A_clᵀ)^k S   (m, 2r).
+    u_ff,n = −Σ_{k=0}^{P−1} M_k w_{n+k} − M_P w̃_{n+P},   M_k = G⁻¹ Bᵀ (A_clᵀ)^k S   (m, 2r).
 
-w_n is the forcing over [t_n, t_{n+1}], so this controller reads the plan up to
-t_{n+P+1} (one period beyond the P samples of MODEL.md §6's preview of commanded
-samples). Samples past the end of the run have w = 0 (the platform has stopped).
+w_{n+k} for k < P is the forcing between two previewed samples, taken exact (the planned
+motion between its samples). The last term has only sample n+P: w̃_n = Γ f(t_n), the
+forcing per unit modal mass at the sample held over the period (Γ below), the rigid
+forcing's zero-order hold. So P = 0 uses w̃_n alone, and the preview never reaches past
+sample n+P. Rows past the end of the run are zero (the platform has stopped).
 
 Kalman filter
 -------------
@@ -67,9 +69,10 @@ beyond r). The stationary prior covariance P solves
 
     P = A P Aᵀ + W − A P Cᵀ (C P Cᵀ + σ² I)⁻¹ C P Aᵀ,   L = P Cᵀ (C P Cᵀ + σ² I)⁻¹ (2r, m).
 
-The controller (current-estimate form, one sample): x̂ ← x̂ + L (y_n − C x̂) (the update
-with the measured V_s), V_n = −K x̂ + u_ff,n, then the prediction
-x̂ ← A x̂ + B clip(V_n, ±V_sat) + w_n for the next sample.
+The controller, at sample n: the prediction x̂_{n|n−1} = A x̂_{n−1|n−1} +
+B clip(V_{n−1}, ±V_sat) + w_{n−1} (w_{n−1} is known at sample n, so the estimator is
+causal for every P; x̂_{0|−1} = 0), the update x̂ ← x̂ + L (y_n − C x̂) with the measured
+V_s, and V_n = −K x̂ + u_ff,n.
 """
 
 from __future__ import annotations
@@ -80,7 +83,7 @@ from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants
-from flexjax.drive import Drive, SampledMotion, rigid_drive
+from flexjax.drive import Drive, SampledMotion, rigid_drive, rigid_force
 from flexjax.loop import Measurement
 from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights
 from flexjax.plant import oscillator_transition
@@ -91,9 +94,11 @@ __all__ = [
     "LQG",
     "LQGModel",
     "LQGState",
+    "held_forcing",
     "kalman_gain",
     "lq_gain",
     "lqg",
+    "lqg_gains",
     "lqg_model",
     "lqg_params",
     "period_forcing",
@@ -297,7 +302,8 @@ def kalman_gain(
 
 @pytree_dataclass
 class LQGState:
-    """The controller's state: the sample index and the prior estimate x̂_{n|n−1}."""
+    """The controller's state: the sample index and A x̂_{n−1|n−1} + B V_{n−1} (the
+    prediction of sample n before its forcing w_{n−1} is added; 0 at sample 0)."""
 
     index: Array  # () int32
     estimate: Array  # (3, 2r)
@@ -313,7 +319,8 @@ class LQG:
     k: Array  # (3, m, 2r) LQ gain
     kalman: Array  # (3, 2r, m) Kalman gain L
     m_ff: Array  # (P + 1, 3, m, 2r) M_k = G⁻¹ Bᵀ (A_clᵀ)^k S
-    w: Array  # (N_c + 1, 3, 2r) the plan's period forcing, a zero row appended (after the end)
+    w: Array  # (N_c + 1, 3, 2r) w_n, the plan's period forcing; a zero row appended
+    w_held: Array  # (N_c + 1, 3, 2r) w̃_n = Γ f(t_n), the sample's forcing held
     v_saturation: Array  # () the amplifier limit the prediction clips at, V
     preview: int = static_field(default=0)
 
@@ -322,6 +329,20 @@ class LQG:
         return LQGState(
             index=jnp.zeros((), jnp.int32), estimate=jnp.zeros(self.a.shape[:2], self.a.dtype)
         )
+
+
+def held_forcing(
+    constants: ModelConstants, motion: SampledMotion, modes: int | None = None
+) -> Array:
+    """w̃_n (N_c + 1, 3, 2r): Γ f(t_n), the rigid forcing per unit modal mass at each
+    control sample (`flexjax.drive.rigid_force` of the commanded samples) held over one
+    period, on the first `modes` modes (default r_sim)."""
+    r = constants.r_sim if modes is None else modes
+    s = motion.samples
+    slider = s.rho_dd * jnp.sin(constants.guide_angle - s.beta)
+    force = rigid_force(constants, slider, s.beta_dd)[..., :r]  # (N_c + 1, 3, r)
+    gamma = jnp.asarray(_force_input(constants, r), force.dtype)  # (3, 2r, r)
+    return jnp.einsum("lsr,nlr->nls", gamma, force)
 
 
 def lqg_params(
@@ -333,25 +354,54 @@ def lqg_params(
     sensor_noise: float = DEFAULT_SENSOR_NOISE,
     force_noise: float = DEFAULT_FORCE_NOISE,
     weights: ObjectiveWeights = DEFAULT_WEIGHTS,
-    drive: Drive | None = None,
+    model: LQGModel | None = None,
 ) -> LQG:
     """The LQG controller of the plant model `constants` (module docstring).
 
     Args:
         motion: the run's plan (`flexjax.drive.sample_motion` on the grid of
-            `constants`); its forcing w_n comes from `rigid_drive`. Or pass `drive`
-            (the run's `Drive`) instead. Neither: no feedforward (w = 0), feedback only.
+            `constants`); its forcing w_n comes from `rigid_drive`, w̃_n from its samples.
+            None: no feedforward (w = 0), feedback only.
         effort: e > 0, 1/V² per period and patch (R = R_vib + e I).
-        preview: P ≥ 0, the samples of w read ahead (static).
+        preview: P ≥ 0, the declared preview: the samples n … n+P are read (static).
         modes: r, the modelled modes (default r_sim).
         sensor_noise, force_noise: σ (V) and σ_f of the Kalman design.
         weights: the objective whose vibration part is the state cost.
+        model: `lqg_model(constants, modes, weights)` when it is at hand (it costs a
+            compilation of the kernel's period map).
 
     Returns `LQG`; start a rollout with `params.init_state()`.
     """
-    if preview < 0:
-        raise ValueError(f"preview must be ≥ 0, got {preview!r}")
-    model = lqg_model(constants, modes, weights)
+    if not isinstance(preview, int) or preview < 0:
+        raise ValueError(f"preview must be an int ≥ 0, got {preview!r}")
+    model = lqg_model(constants, modes, weights) if model is None else model
+    m_ff, k, l = lqg_gains(model, effort, preview, sensor_noise, force_noise)  # noqa: E741
+    r = model.modes
+    dtype = constants.omega.dtype
+    if motion is None:
+        w = w_held = jnp.zeros((1, N_LINKS, 2 * r), dtype)
+    else:
+        w = period_forcing(constants, rigid_drive(motion, constants), r)
+        w = jnp.concatenate([w, jnp.zeros_like(w[:1])])
+        w_held = held_forcing(constants, motion, r).astype(dtype)
+
+    def arr(x):
+        return jnp.asarray(x, dtype)
+
+    return LQG(a=arr(model.a), b=arr(model.b), c=arr(model.c), k=arr(k), kalman=arr(l),
+               m_ff=arr(m_ff), w=w, w_held=w_held, v_saturation=arr(constants.v_saturation),
+               preview=preview)  # fmt: skip
+
+
+def lqg_gains(
+    model: LQGModel,
+    effort: float,
+    preview: int = 0,
+    sensor_noise: float = DEFAULT_SENSOR_NOISE,
+    force_noise: float = DEFAULT_FORCE_NOISE,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M (P + 1, 3, m, 2r), K (3, m, 2r), L (3, 2r, m)): the preview, LQ and Kalman
+    gains of `model` at `effort` (module docstring), NumPy float64."""
     k, s = lq_gain(model, effort)
     l, _ = kalman_gain(model, sensor_noise, force_noise)  # noqa: E741
     a, b = model.a, model.b
@@ -363,38 +413,25 @@ def lqg_params(
     for _ in range(preview + 1):
         m_ff.append(term @ power)
         power = a_cl_t @ power
-    dtype = constants.omega.dtype
-    if drive is None and motion is not None:
-        drive = rigid_drive(motion, constants)
-    r = model.modes
-    if drive is None:
-        w = jnp.zeros((1, N_LINKS, 2 * r), dtype)
-    else:
-        w = period_forcing(constants, drive, r)
-        w = jnp.concatenate([w, jnp.zeros_like(w[:1])])
-
-    def arr(x):
-        return jnp.asarray(x, dtype)
-
-    return LQG(a=arr(a), b=arr(b), c=arr(model.c), k=arr(k), kalman=arr(l), m_ff=arr(np.stack(m_ff)),
-               w=w, v_saturation=arr(constants.v_saturation), preview=preview)  # fmt: skip
+    return np.stack(m_ff), k, l
 
 
 def lqg(params: LQG, state: LQGState, measurement: Measurement) -> tuple[Array, LQGState]:
-    """One sample of LQG with preview (module docstring): update x̂ with the measured V_s
-    (3, m), V_n = −K x̂ + u_ff,n (3, m), predict x̂ for sample n + 1."""
+    """One sample n of LQG with preview (module docstring): add w_{n−1} to the
+    prediction, update x̂ with the measured V_s (3, m), V_n = −K x̂ + u_ff,n (3, m)
+    with u_ff,n from w_n … w_{n+P−1} and w̃_{n+P}, then A x̂ + B clip(V_n) for n + 1."""
     n, x = state.index, state.estimate
+    last = params.w.shape[0] - 1
+    x = x + jnp.where(n > 0, params.w[jnp.clip(n - 1, 0, last)], 0.0)
     y = measurement.v_sensor.astype(x.dtype)
     x = x + jnp.einsum("lsm,lm->ls", params.kalman, y - jnp.einsum("lms,ls->lm", params.c, x))
-    last = params.w.shape[0] - 1
-    rows = jnp.minimum(n + jnp.arange(params.preview + 1), last)
-    w_window = params.w[rows]  # (P + 1, 3, 2r)
-    u_ff = -jnp.einsum("plms,pls->lm", params.m_ff, w_window)
+    p = params.preview
+    rows = jnp.minimum(n + jnp.arange(p), last)
+    exact = jnp.einsum("plms,pls->lm", params.m_ff[:p], params.w[rows])
+    held_row = jnp.minimum(n + p, params.w_held.shape[0] - 1)
+    held = jnp.where(n + p <= params.w_held.shape[0] - 1, params.w_held[held_row], 0.0)
+    u_ff = -exact - jnp.einsum("lms,ls->lm", params.m_ff[p], held)
     volts = u_ff - jnp.einsum("lms,ls->lm", params.k, x)
     applied = jnp.clip(volts, -params.v_saturation, params.v_saturation)
-    x_next = (
-        jnp.einsum("lst,lt->ls", params.a, x)
-        + jnp.einsum("lsm,lm->ls", params.b, applied)
-        + w_window[0]
-    )
+    x_next = jnp.einsum("lst,lt->ls", params.a, x) + jnp.einsum("lsm,lm->ls", params.b, applied)
     return volts.astype(measurement.v_sensor.dtype), LQGState(index=n + 1, estimate=x_next)

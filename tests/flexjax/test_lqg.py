@@ -159,8 +159,8 @@ def test_lqg_reduces_loss_vib_and_approaches_the_bound(constants, motion):
     certified lower bound of min J_e (the bound is never beaten: its `lower` is a lower
     bound for every voltage sequence in the box).
 
-    Measured: loss_vib / none 0.1798 (feedback only), 0.1058 (P = 0), 0.0811 (P = 5),
-    0.0862 (P = 100; it buys its J_e with less voltage: v_rms 24.2 V against 25.8 V);
+    Measured: loss_vib / none 0.1798 (feedback only), 0.1481 (P = 0: the held forcing of
+    the current sample), 0.0840 (P = 5), 0.0862 (P = 100; it buys its J_e with less voltage);
     J_e / lower 1.0041 at P = 100 (the stationary cost has no settling ramp and the
     model no β̇² term)."""
     effort = 1e-5

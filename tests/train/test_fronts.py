@@ -193,3 +193,31 @@ def test_feedforward_runs_per_member_as_an_independent_rollout(small):
     assert np.abs(direct.v_act).max() > 0.01  # the feedforward acts
     runs = evaluate(suite, {"ff": candidate}, reference=base).runs["ff"]
     assert compare.check_above_floor(runs, bounds, "ff_emc") == 2
+
+
+def test_lqg_family_runs_per_member_as_an_independent_rollout(small):
+    """`families.lqg_family` at P = 10 on member 1 (its own plan, the shared gains)
+    equals a rollout of `lqg_params` built by hand for that member, with the same noise
+    draw; and no run lies below its floor."""
+    import flexjax as fj
+    from flexjax.control.lqg import lqg, lqg_params
+    from flexjax.loop import SensorNoise
+    from train import harness as H
+
+    suite, base, bounds = small
+    effort = 1e-5
+    candidate = families.lqg_family(suite, 10)(effort)
+    records = H.run_classical(suite, "point_to_point", candidate)
+    s = suite.set("point_to_point")
+    p = suite.params
+    motion = fj.sample_motion(s.trajectories[1], p.geometry, p.dt, p.substeps)
+    params = lqg_params(suite.nominal, motion, effort, preview=10, weights=suite.config.weights,
+                        sensor_noise=suite.config.sensor_noise,
+                        force_noise=families.LQG_FORCE_NOISE)  # fmt: skip
+    drive = jax.tree.map(lambda x: x[1], suite.drives["point_to_point"])
+    noise = SensorNoise(sigma=np.asarray(suite.config.sensor_noise), key=H.noise_keys(s)[1])
+    direct = fj.rollout(s.member(1), drive, lqg, params, params.init_state(), noise=noise).recorded
+    np.testing.assert_allclose(records.v_act[1], direct.v_act, rtol=1e-9, atol=1e-12)
+    assert np.abs(direct.v_act).max() > 0.01  # it acts
+    runs = evaluate(suite, {"lqg": candidate}, reference=base).runs["lqg"]
+    assert compare.check_above_floor(runs, bounds, "lqg_p10") == 2
