@@ -274,6 +274,53 @@ def learned_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
     return [*lines, ""]
 
 
+def _best(cell: dict[str, Any] | None) -> str:
+    if cell is None:
+        return "— (none spans it)"
+    return f"{cell['score']:.3g} / {cell['bound_fraction']:.2f} {cell['family']}"
+
+
+def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[str]:
+    """The headline by declared preview (MODEL.md §7): per set and budget, the causal
+    family with the highest bound_fraction among those with P ≤ 0 and P ≤ 10 (and the
+    privileged ones, whole plan), and the target: bound_fraction ≥ 0.9 for some causal
+    P ≤ 10 family at every budget of `fronts.TARGET_BUDGETS` (0.03 … 5 V)."""
+    budgets = fronts.REPORT_BUDGETS
+    previews = families.DECLARED_PREVIEW
+    privileged = {k: 0 for k, v in previews.items() if v is None}
+    lines = ["### Headline by declared preview P", "",
+             "Per budget, the best envelope (highest bound_fraction; score / bound_fraction "
+             "family) among the causal families that read at most P samples ahead (a family "
+             "with P = 0 counts for P = 10 too), and among the privileged ones (the whole "
+             "plan). Read only inside each envelope's budget range.", "",
+             "| set | preview | " + " | ".join(f"{b:g} V" for b in budgets) + " |",
+             "|---|---|" + "---|" * len(budgets)]  # fmt: skip
+    targets = []
+    for set_name in set_names:
+        set_floor = comparison.bounds[set_name][0]
+        for label, table, limit in (("P = 0", previews, 0), ("P = 10", previews, 10),
+                                    ("privileged", privileged, 0)):  # fmt: skip
+            cells = fronts.best_within_preview(comparison.sweeps, set_name, set_floor,
+                                               table, limit, budgets)  # fmt: skip
+            lines.append(f"| {set_name} | {label} | " + " | ".join(_best(c) for c in cells) + " |")
+        grid = fronts.best_within_preview(comparison.sweeps, set_name, set_floor, previews, 10)
+        spanned = [(b, c) for b, c in zip(fronts.TARGET_BUDGETS, grid, strict=True) if c]
+        met = [b for b, c in spanned if c["bound_fraction"] >= fronts.TARGET_FRACTION]
+        missing = [b for b, c in zip(fronts.TARGET_BUDGETS, grid, strict=True) if c is None]
+        text = f"- {set_name}: met at {len(met)} of {len(fronts.TARGET_BUDGETS)} budgets"
+        if spanned:
+            worst_b, worst = min(spanned, key=lambda bc: bc[1]["bound_fraction"])
+            text += (f"; least bound_fraction {worst['bound_fraction']:.2f} at {worst_b:.2g} V "
+                     f"({worst['family']})")  # fmt: skip
+        if missing:
+            text += "; no P ≤ 10 envelope spans " + ", ".join(f"{b:.2g}" for b in missing) + " V"
+        targets.append(text + ".")
+    lines += ["", f"Target: bound_fraction ≥ {fronts.TARGET_FRACTION} for some causal family "
+              "with P ≤ 10 at every budget of "
+              + ", ".join(f"{b:.2g}" for b in fronts.TARGET_BUDGETS) + " V:", "", *targets, ""]  # fmt: skip
+    return lines
+
+
 def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
     """The report's fronts section: per set, every family's score / bound_fraction at
     `fronts.REPORT_BUDGETS`, the lowest family there, the paired comparisons against paper
@@ -299,19 +346,25 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
         lines += ["", "Lowest family: " + "; ".join(
             f"{b:g} V: {name or '— (no family spans it)'}" for b, name in zip(budgets, best, strict=True)
         ) + "."]  # fmt: skip
-        reference = [s for s in comparison.sweeps if s.family == "paper_emc"]
-        if reference:
+        for ref_name, ref_label in (("paper_emc", "paper EMC"), ("lqg_p10", "LQG (P = 10)")):
+            reference = [s for s in comparison.sweeps if s.family == ref_name]
+            if not reference:
+                continue
             ref_points = reference[0].on(set_name)
             for s in comparison.sweeps:
-                if s.family == "paper_emc":
+                if s.family == ref_name:
                     continue
                 verdict = fronts.below(s.on(set_name), ref_points)
+                gaps = [d["difference"][0] for d in verdict["points"]]
+                gap = (f"; score minus {ref_label}'s from {min(gaps):+.3g} to {max(gaps):+.3g}"
+                       if gaps else "")  # fmt: skip
                 lines.append(
-                    f"- {s.family} against paper EMC's envelope (paired, 95 %): "
+                    f"- {s.family} against {ref_label}'s envelope (paired, 95 %): "
                     f"{verdict['compared']} envelope points inside its budget range, "
-                    f"{verdict['below']} below, {verdict['above']} above."
+                    f"{verdict['below']} below, {verdict['above']} above{gap}."
                 )
         lines.append("")
+    lines += preview_section(comparison, set_names)
     lines += learned_section(comparison, set_names)
     lines += ["Where the sweeps stopped (λ from 10 down, half a decade apart; LQG's effort "
               "e from 1e−2 down, half a decade apart):", ""]  # fmt: skip

@@ -33,6 +33,9 @@ from flexjax.metrics import bootstrap_interval, bound_fraction, pooled_v_rms
 __all__ = [
     "CSV_COLUMNS",
     "REPORT_BUDGETS",
+    "TARGET_BUDGETS",
+    "TARGET_FRACTION",
+    "best_within_preview",
     "FrontPoint",
     "Sweep",
     "at_budget",
@@ -230,6 +233,9 @@ def below(front: Sequence[FrontPoint], reference: Sequence[FrontPoint], seed: in
 # outputs
 
 REPORT_BUDGETS = (0.03, 0.3, 3.0)  # V, the budgets at which the report reads every front
+# The budget grid of the preview headline's target: 0.03 … 5 V, 10 points, log-spaced.
+TARGET_BUDGETS = tuple(float(x) for x in np.logspace(np.log10(0.03), np.log10(5.0), 10))
+TARGET_FRACTION = 0.9
 CSV_COLUMNS = ("controller", "knob_name", "knob", "set", "v_rms", "v_peak", "score",
                "score_ci_low", "score_ci_high", "bound_fraction", "on_envelope", "diverged")  # fmt: skip
 
@@ -298,3 +304,34 @@ def lowest(table: Sequence[Mapping[str, Any]], index: int) -> str | None:
         if best is None or cell["score"] < best[1]:
             best = (row["family"], cell["score"])
     return None if best is None else best[0]
+
+
+def best_within_preview(
+    sweeps: Sequence[Sweep],
+    set_name: str,
+    floor: Any,
+    previews: Mapping[str, int | None],
+    max_preview: int,
+    budgets: Sequence[float] = TARGET_BUDGETS,
+) -> list[dict[str, Any] | None]:
+    """Per budget, the family with the highest bound_fraction among the causal ones
+    whose declared preview (`previews[family]`; None: unlimited, privileged; a family
+    not listed is left out) is ≤ `max_preview` and whose envelope spans the budget
+    (no extrapolation past its ends): {"family", "score", "bound_fraction"}, or None
+    where no such family spans it."""
+    out: list[dict[str, Any] | None] = []
+    for b in budgets:
+        best = None
+        for s in sweeps:
+            preview = previews.get(s.family, -1)
+            if preview is None or preview < 0 or preview > max_preview:
+                continue
+            front = envelope(s.on(set_name))
+            if not front or not front[0].budget <= b <= front[-1].budget:
+                continue
+            score = float(np.mean(interpolate(front, b)))
+            fraction = bound_fraction(score, floor.floor_at(b), b)
+            if best is None or fraction > best["bound_fraction"]:
+                best = {"family": s.family, "score": score, "bound_fraction": fraction}
+        out.append(best)
+    return out

@@ -164,6 +164,37 @@ def test_envelope_interpolation_and_paired_differences():
     assert fronts.at_budget(env, 10.0) == (pytest.approx(0.4), 1.0)  # read at its end
 
 
+def test_best_within_preview_respects_the_declared_preview_and_the_envelope_range():
+    """The headline picks, per budget, the highest bound_fraction among the families whose
+    declared P is within the limit, reads each envelope only inside its range, and never
+    counts a privileged (None) or undeclared family. Floor: score 0.5 everywhere, so
+    bound_fraction = (1 − score) / 0.5."""
+
+    class Flat:
+        def floor_at(self, budget):
+            return 0.5
+
+    def family(name, points):
+        return fronts.Sweep(name, "k", [dataclasses.replace(_point(i, (sc,), (b,)), family=name)
+                                         for i, (sc, b) in enumerate(points)])  # fmt: skip
+
+    sweeps = [
+        family("p0", [(0.9, 0.01), (0.8, 1.0)]),
+        family("p10", [(0.6, 0.1), (0.55, 10.0)]),
+        family("oracle", [(0.5, 0.001), (0.5, 100.0)]),
+        family("unknown", [(0.5, 0.001), (0.5, 100.0)]),
+    ]
+    previews = {"p0": 0, "p10": 10, "oracle": None}
+    budgets = (0.01, 0.1, 5.0, 20.0)
+    p0 = fronts.best_within_preview(sweeps, "s", Flat(), previews, 0, budgets)
+    p10 = fronts.best_within_preview(sweeps, "s", Flat(), previews, 10, budgets)
+    assert [c and c["family"] for c in p0] == ["p0", "p0", None, None]
+    assert p0[0]["bound_fraction"] == pytest.approx(0.2)
+    assert [c and c["family"] for c in p10] == ["p0", "p10", "p10", None]
+    assert p10[1]["bound_fraction"] == pytest.approx(0.8)  # p10 at its first point
+    assert p0[1]["score"] == pytest.approx(0.85)  # the geometric middle of p0's range
+
+
 def test_feedforward_runs_per_member_as_an_independent_rollout(small):
     """ff_emc through the harness (per-member plans, `Classical.member_inputs`) equals, on
     member 1, `flexjax.rollout` of with_feedback(modal_feedback) built by hand from that
