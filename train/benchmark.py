@@ -52,6 +52,7 @@ from train.files import write_text
 
 __all__ = [
     "DEFAULT_OUT",
+    "check_artefact_unseen",
     "check_test_members_unseen",
     "TABLE_KEYS",
     "build_parser",
@@ -202,6 +203,24 @@ def check_test_members_unseen(
     test = [t for s in suite.sets for t in s.trajectories]
     hashes = check_disjoint({"test": test, "training": seen})
     return {name: len(set(values)) for name, values in hashes.items()}
+
+
+def check_artefact_unseen(suite: Any, artefact: Path) -> int:
+    """Raise ValueError if a trajectory that `train.tune_ff`'s artefact records as tuned
+    on (its entries' training and validation content hashes) is a test member of
+    `suite`. Returns the number of distinct hashes checked."""
+    from flexjax.trajectories import trajectory_hash
+
+    data = json.loads(Path(artefact).read_text())
+    seen = {h for entries in data.get("previews", {}).values() for entry in entries.values()
+            for hashes in entry["tuning"]["trajectory_hashes"].values() for h in hashes}  # fmt: skip
+    test = {trajectory_hash(t) for s in suite.sets for t in s.trajectories}
+    shared = seen & test
+    if shared:
+        raise ValueError(
+            f"{artefact} was tuned on {len(shared)} test members: {sorted(shared)[:3]}"
+        )
+    return len(seen)
 
 
 # --------------------------------------------------------------------------- tables
@@ -514,6 +533,20 @@ def main(argv: list[str] | None = None) -> int:
             artefact=read, retune=args.retune, write=out / "tuned_emc.json", log=log,
         )  # fmt: skip
         candidates["tuned_emc"] = tuned_family[suite.config.weights.effort]
+    tuned_ff: dict[str, dict[float, Any]] = {}
+    if not args.no_tune and not args.no_fronts:
+        # FIR feedforward + EMC, tuned jointly (train.tune_ff): read from the committed
+        # artefact (the default profile) in every run; --retune tunes again into --out.
+        from train import tune_ff
+
+        for preview in tune_ff.PREVIEWS:
+            tuned_ff[f"tuned_ff_emc_p{preview}"] = tune_ff.tuned_ff_emc_candidates(
+                suite, preview, artefact=None if args.retune else tune_ff.ARTEFACT,
+                retune=args.retune, write=out / "tuned_ff_emc.json", log=log,
+            )  # fmt: skip
+        check_artefact_unseen(
+            suite, tune_ff.ARTEFACT if not args.retune else out / "tuned_ff_emc.json"
+        )
 
     agents = {} if args.no_rl else _agent_dirs(Path(args.agents))
     trained_here = False
@@ -561,9 +594,13 @@ def main(argv: list[str] | None = None) -> int:
     comparison = None
     if not args.no_fronts:
         cache = floor.cache_path(testset.CURRENT) if frozen else out / "bound.json"
+        # The quick profile reads LQG's and the privileged families' grids a decade apart.
+        step = 2 if args.quick else 1
         comparison = compare.run(
-            suite, evaluation, seeds, cache, tuned_family, tuning or {}, log=log
-        )
+            suite, evaluation, seeds, cache, tuned_family, tuning or {}, log=log,
+            tuned_ff=tuned_ff, lqg_efforts=families.LQG_EFFORTS[::step],
+            privileged_multipliers=families.PRIVILEGED_MULTIPLIERS[::step],
+        )  # fmt: skip
 
     studied = None
     if args.robustness:

@@ -76,10 +76,13 @@ def run(
     lambdas: Sequence[float] = families.LAMBDAS,
     log: Callable[[str], None] = print,
     lqg_efforts: Sequence[float] = families.LQG_EFFORTS,
+    tuned_ff: Mapping[str, Mapping[float, Any]] | None = None,
+    privileged_multipliers: Sequence[float] = families.PRIVILEGED_MULTIPLIERS,
 ) -> Comparison:
     """The bound of every set, the λ sweeps of paper EMC and IMSC, the feedforward's κ
     sweep, LQG with preview (P = 0 and 10) over its effort, the privileged replay of the
-    nominal bound and LQG with full preview over the set multiplier, tuned EMC at its
+    nominal bound and LQG with full preview over the set multiplier, tuned EMC and the
+    tuned FIR feedforward + EMC (`tuned_ff`: family → effort → candidate) at their
     efforts and one point per learned family of `extra` (name → its seeds' harness
     candidates, e.g. the RL agents: the point averages the seeds, `train.learned`), all
     scored against `evaluation`'s uncontrolled runs."""
@@ -99,7 +102,8 @@ def run(
         2 * len(lambdas)
         + len(families.FF_SCALES)
         + len(families.LQG_PREVIEWS) * len(lqg_efforts)
-        + 2 * len(families.PRIVILEGED_MULTIPLIERS)
+        + 2 * len(privileged_multipliers)
+        + sum(len(v) for v in (tuned_ff or {}).values())
         + len(tuned)
         + sum(len(seeds) for seeds in extra.values())
     )
@@ -136,13 +140,19 @@ def run(
         ))  # fmt: skip
     for name, make in families.horizon_families(suite).items():  # privileged: the whole plan
         sweeps.append(fronts.sweep(
-            name, "multiplier", families.PRIVILEGED_MULTIPLIERS,
+            name, "multiplier", privileged_multipliers,
             lambda mu, make=make, name=name: score(make(mu), f"{name}@{mu:g}"), bounds, log=log,
         ))  # fmt: skip
     if tuned:
         sweeps.append(fronts.sweep(
             "tuned_emc", "effort", sorted(tuned, reverse=True),
             lambda e: score(tuned[e], f"tuned_emc@{e:g}"), bounds,
+            stop_at_divergence=False, log=log,
+        ))  # fmt: skip
+    for name, per_effort in (tuned_ff or {}).items():
+        sweeps.append(fronts.sweep(
+            name, "effort", sorted(per_effort, reverse=True),
+            lambda e, name=name, c=per_effort: score(c[e], f"{name}@{e:g}"), bounds,
             stop_at_divergence=False, log=log,
         ))  # fmt: skip
     learned_runs = {}
@@ -234,6 +244,8 @@ def _cell(cell: dict[str, Any] | None) -> str:
     text = f"{cell['score']:.3g}"
     if cell["bound_fraction"] is not None:
         text += f" / {cell['bound_fraction']:.2f}"
+        if cell["bound_fraction"] > 1:
+            text += "‡"  # between two sparse envelope points: no run lies there
     if not cell["inside"]:
         text += f" (at {cell['budget']:.2g} V, its end)"
     return text
@@ -276,8 +288,9 @@ def learned_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
 
 def _best(cell: dict[str, Any] | None) -> str:
     if cell is None:
-        return "— (none spans it)"
-    return f"{cell['score']:.3g} / {cell['bound_fraction']:.2f} {cell['family']}"
+        return "— (no run within it)"
+    return (f"{cell['score']:.3g} / {cell['bound_fraction']:.2f} {cell['family']} "
+            f"({cell['budget']:.2g} V)")  # fmt: skip
 
 
 def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[str]:
@@ -289,10 +302,12 @@ def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
     previews = families.DECLARED_PREVIEW
     privileged = {k: 0 for k, v in previews.items() if v is None}
     lines = ["### Headline by declared preview P", "",
-             "Per budget, the best envelope (highest bound_fraction; score / bound_fraction "
-             "family) among the causal families that read at most P samples ahead (a family "
-             "with P = 0 counts for P = 10 too), and among the privileged ones (the whole "
-             "plan). Read only inside each envelope's budget range.", "",
+             "Per budget b, the best family (highest bound_fraction; score / bound_fraction "
+             "family (the run's pooled v_rms)) among the causal families that read at most P "
+             "samples ahead (a family with P = 0 counts for P = 10 too), and among the "
+             "privileged ones (the whole plan). Conservative, with no interpolation: each "
+             "family's best envelope point that spends at most b, its bound_fraction against "
+             "the floor at b.", "",
              "| set | preview | " + " | ".join(f"{b:g} V" for b in budgets) + " |",
              "|---|---|" + "---|" * len(budgets)]  # fmt: skip
     targets = []
@@ -307,13 +322,17 @@ def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
         spanned = [(b, c) for b, c in zip(fronts.TARGET_BUDGETS, grid, strict=True) if c]
         met = [b for b, c in spanned if c["bound_fraction"] >= fronts.TARGET_FRACTION]
         missing = [b for b, c in zip(fronts.TARGET_BUDGETS, grid, strict=True) if c is None]
+        short = [f"{b:.2g} V ({c['bound_fraction']:.2f})" for b, c in spanned
+                 if c["bound_fraction"] < fronts.TARGET_FRACTION]  # fmt: skip
         text = f"- {set_name}: met at {len(met)} of {len(fronts.TARGET_BUDGETS)} budgets"
         if spanned:
             worst_b, worst = min(spanned, key=lambda bc: bc[1]["bound_fraction"])
             text += (f"; least bound_fraction {worst['bound_fraction']:.2f} at {worst_b:.2g} V "
                      f"({worst['family']})")  # fmt: skip
+        if short:
+            text += "; missed at " + ", ".join(short)
         if missing:
-            text += "; no P ≤ 10 envelope spans " + ", ".join(f"{b:.2g}" for b in missing) + " V"
+            text += "; no P ≤ 10 run within " + ", ".join(f"{b:.2g}" for b in missing) + " V"
         targets.append(text + ".")
     lines += ["", f"Target: bound_fraction ≥ {fronts.TARGET_FRACTION} for some causal family "
               "with P ≤ 10 at every budget of "
@@ -330,7 +349,10 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
              "Mean score (loss_vib / no control; 0 perfect, 1 no control) / the set's "
              "bound_fraction, read on each family's Pareto envelope at the pooled v_rms of "
              "the column (linear in log budget between its points; beyond its range, at "
-             "its end, as marked). The bound's row is its certified floor.", ""]  # fmt: skip
+             "its end, as marked). The bound's row is its certified floor. ‡: the interpolation "
+             "between two of the family's points crosses the floor (no run lies there: every "
+             "run is checked above its floor); the headline by preview below does not "
+             "interpolate.", ""]  # fmt: skip
     for set_name in set_names:
         set_floor = comparison.bounds[set_name][0]
         table = fronts.budget_table(comparison.sweeps, set_name, set_floor, budgets)

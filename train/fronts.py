@@ -314,11 +314,15 @@ def best_within_preview(
     max_preview: int,
     budgets: Sequence[float] = TARGET_BUDGETS,
 ) -> list[dict[str, Any] | None]:
-    """Per budget, the family with the highest bound_fraction among the causal ones
+    """Per budget b, the family with the highest bound_fraction among the causal ones
     whose declared preview (`previews[family]`; None: unlimited, privileged; a family
-    not listed is left out) is ≤ `max_preview` and whose envelope spans the budget
-    (no extrapolation past its ends): {"family", "score", "bound_fraction"}, or None
-    where no such family spans it."""
+    not listed is left out) is ≤ `max_preview`: {"family", "score", "budget",
+    "bound_fraction"}, or None where no such family has a point within b.
+
+    Conservative, with no interpolation: a family's score at b is that of its best
+    envelope point that spends at most b (pooled v_rms ≤ b; a run that exists), and its
+    bound_fraction is taken against the floor at b itself, (1 − score)/(1 − floor(b)).
+    (Interpolating between sparse points can cross the floor, which no run can.)"""
     out: list[dict[str, Any] | None] = []
     for b in budgets:
         best = None
@@ -326,12 +330,14 @@ def best_within_preview(
             preview = previews.get(s.family, -1)
             if preview is None or preview < 0 or preview > max_preview:
                 continue
-            front = envelope(s.on(set_name))
-            if not front or not front[0].budget <= b <= front[-1].budget:
+            within = [p for p in envelope(s.on(set_name)) if p.budget <= b * (1 + 1e-9)]
+            if not within:
                 continue
-            score = float(np.mean(interpolate(front, b)))
+            point = within[-1]  # the envelope's scores fall with the budget
+            score = float(np.mean(point.scores))
             fraction = bound_fraction(score, floor.floor_at(b), b)
             if best is None or fraction > best["bound_fraction"]:
-                best = {"family": s.family, "score": score, "bound_fraction": fraction}
+                best = {"family": s.family, "score": score, "budget": point.budget,
+                        "bound_fraction": fraction}  # fmt: skip
         out.append(best)
     return out

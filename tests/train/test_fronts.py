@@ -164,11 +164,11 @@ def test_envelope_interpolation_and_paired_differences():
     assert fronts.at_budget(env, 10.0) == (pytest.approx(0.4), 1.0)  # read at its end
 
 
-def test_best_within_preview_respects_the_declared_preview_and_the_envelope_range():
-    """The headline picks, per budget, the highest bound_fraction among the families whose
-    declared P is within the limit, reads each envelope only inside its range, and never
-    counts a privileged (None) or undeclared family. Floor: score 0.5 everywhere, so
-    bound_fraction = (1 − score) / 0.5."""
+def test_best_within_preview_respects_the_declared_preview_and_spends_at_most_the_budget():
+    """The headline picks, per budget b, the highest bound_fraction among the families
+    whose declared P is within the limit, from each envelope's best point that spends at
+    most b (no interpolation), and never counts a privileged (None) or undeclared family.
+    Floor: score 0.5 everywhere, so bound_fraction = (1 − score) / 0.5."""
 
     class Flat:
         def floor_at(self, budget):
@@ -185,14 +185,16 @@ def test_best_within_preview_respects_the_declared_preview_and_the_envelope_rang
         family("unknown", [(0.5, 0.001), (0.5, 100.0)]),
     ]
     previews = {"p0": 0, "p10": 10, "oracle": None}
-    budgets = (0.01, 0.1, 5.0, 20.0)
+    budgets = (0.005, 0.01, 0.5, 5.0, 20.0)
     p0 = fronts.best_within_preview(sweeps, "s", Flat(), previews, 0, budgets)
     p10 = fronts.best_within_preview(sweeps, "s", Flat(), previews, 10, budgets)
-    assert [c and c["family"] for c in p0] == ["p0", "p0", None, None]
-    assert p0[0]["bound_fraction"] == pytest.approx(0.2)
-    assert [c and c["family"] for c in p10] == ["p0", "p10", "p10", None]
-    assert p10[1]["bound_fraction"] == pytest.approx(0.8)  # p10 at its first point
-    assert p0[1]["score"] == pytest.approx(0.85)  # the geometric middle of p0's range
+    assert [c and c["family"] for c in p0] == [None, "p0", "p0", "p0", "p0"]
+    assert p0[2]["score"] == pytest.approx(0.9)  # not 0.85: the 1 V point costs more
+    assert p0[1]["bound_fraction"] == pytest.approx(0.2)
+    assert p0[4]["score"] == pytest.approx(0.8) and p0[4]["budget"] == pytest.approx(1.0)
+    assert [c and c["family"] for c in p10] == [None, "p0", "p10", "p10", "p10"]
+    assert p10[2]["bound_fraction"] == pytest.approx(0.8)
+    assert p10[4]["score"] == pytest.approx(0.55)
 
 
 def test_feedforward_runs_per_member_as_an_independent_rollout(small):
