@@ -21,8 +21,11 @@ from flexjax.control.feedforward import (
     Feedforward,
     feedforward,
     feedforward_params,
+    feedforward_plus,
     with_feedback,
 )
+from flexjax.control.fir import FIR, fir_feedforward, fir_params, fir_with_feedback
+from flexjax.control.horizon import horizon_lqg, horizon_lqg_params, replay, replay_params
 from flexjax.control.lqg import LQG, LQGState, lqg, lqg_model, lqg_params
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import (
@@ -39,6 +42,7 @@ from flexjax.control.ppf import PPF, ppf
 
 __all__ = [
     "DelayState",
+    "FIR",
     "Feedforward",
     "LQG",
     "LQGState",
@@ -55,6 +59,12 @@ __all__ = [
     "estimate_rate",
     "feedforward",
     "feedforward_params",
+    "feedforward_plus",
+    "fir_feedforward",
+    "fir_params",
+    "fir_with_feedback",
+    "horizon_lqg",
+    "horizon_lqg_params",
     "imsc_gains",
     "lowpass_coefficient",
     "lqg",
@@ -70,6 +80,8 @@ __all__ = [
     "no_control",
     "online_emc",
     "ppf",
+    "replay",
+    "replay_params",
     "synthesizer_matrix",
     "velocity_feedback",
     "with_feedback",

@@ -107,19 +107,25 @@ def feedforward(params: Feedforward, state: Array, measurement: Measurement) -> 
 
 
 @functools.cache
-def with_feedback(feedback: Controller) -> Controller:
-    """The controller `feedforward` + `feedback` (MODEL.md §6: they add): params
-    (Feedforward, feedback's params), state (sample index, feedback's state), voltages
-    V = V_ff + V_fb (3, m) before the amplifier clips their sum. Cached, so that one
-    `feedback` gives one function (a static argument of jitted rollouts compiles once)."""
+def feedforward_plus(feedforward_law: Controller, feedback: Controller) -> Controller:
+    """The controller `feedforward_law` + `feedback` (MODEL.md §6: they add): params
+    (the law's params, feedback's params), state (the law's state, feedback's state),
+    voltages V = V_ff + V_fb (3, m) before the amplifier clips their sum. Cached, so that
+    one pair gives one function (a static argument of jitted rollouts compiles once)."""
 
     def controller(
-        params: tuple[Feedforward, Any], state: tuple[Array, Any], measurement: Measurement
-    ) -> tuple[Array, tuple[Array, Any]]:
-        v_ff, ff_state = feedforward(params[0], state[0], measurement)
+        params: tuple[Any, Any], state: tuple[Any, Any], measurement: Measurement
+    ) -> tuple[Array, tuple[Any, Any]]:
+        v_ff, ff_state = feedforward_law(params[0], state[0], measurement)
         v_fb, fb_state = feedback(params[1], state[1], measurement)
         return v_ff + v_fb, (ff_state, fb_state)
 
-    name = getattr(feedback, "__name__", repr(feedback))
-    controller.__name__ = controller.__qualname__ = f"with_feedback({name})"
+    names = (getattr(f, "__name__", repr(f)) for f in (feedforward_law, feedback))
+    controller.__name__ = controller.__qualname__ = "{} + {}".format(*names)
     return controller
+
+
+def with_feedback(feedback: Controller) -> Controller:
+    """`feedforward_plus(feedforward, feedback)`: the model-based canceller + `feedback`;
+    params (Feedforward, feedback's params), state (sample index, feedback's state)."""
+    return feedforward_plus(feedforward, feedback)

@@ -42,14 +42,12 @@ Feedback and feedforward add: `fir_with_feedback(feedback)` (as
 
 from __future__ import annotations
 
-import functools
-from typing import Any
-
 import jax.numpy as jnp
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants
+from flexjax.control.feedforward import feedforward_plus
 from flexjax.control.modal import synthesizer_matrix
 from flexjax.drive import SampledMotion, rigid_force
 from flexjax.loop import Controller, Measurement
@@ -187,22 +185,10 @@ def fir_feedforward(params: FIR, state: Array, measurement: Measurement) -> tupl
     return volts.astype(measurement.v_sensor.dtype), state + 1
 
 
-@functools.cache
 def fir_with_feedback(feedback: Controller) -> Controller:
-    """The controller `fir_feedforward` + `feedback` (MODEL.md §6: they add).
-
-    params: (FIR, feedback's params); state: (sample index int32 (), feedback's state),
-    initially (`FIR.init_state()`, feedback's initial state); voltages V = V_ff + V_fb
-    (3, m), before the amplifier clips their sum. Cached, so that one `feedback` gives one
-    function (a static argument of jitted rollouts compiles once)."""
-
-    def controller(
-        params: tuple[FIR, Any], state: tuple[Array, Any], measurement: Measurement
-    ) -> tuple[Array, tuple[Array, Any]]:
-        v_ff, ff_state = fir_feedforward(params[0], state[0], measurement)
-        v_fb, fb_state = feedback(params[1], state[1], measurement)
-        return v_ff + v_fb, (ff_state, fb_state)
-
-    name = getattr(feedback, "__name__", repr(feedback))
-    controller.__name__ = controller.__qualname__ = f"fir_with_feedback({name})"
-    return controller
+    """The controller `fir_feedforward` + `feedback` (MODEL.md §6: they add;
+    `flexjax.control.feedforward.feedforward_plus`). params: (FIR, feedback's params);
+    state: (sample index int32 (), feedback's state), initially (`FIR.init_state()`,
+    feedback's initial state); voltages V = V_ff + V_fb (3, m), before the amplifier
+    clips their sum."""
+    return feedforward_plus(fir_feedforward, feedback)
