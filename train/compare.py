@@ -319,6 +319,10 @@ def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
                                                table, limit, budgets)  # fmt: skip
             lines.append(f"| {set_name} | {label} | " + " | ".join(_best(c) for c in cells) + " |")
         grid = fronts.best_within_preview(comparison.sweeps, set_name, set_floor, previews, 10)
+        read = fronts.best_within_preview(comparison.sweeps, set_name, set_floor, previews, 10,
+                                          interpolated=True)  # fmt: skip
+        met_read = sum(c is not None and c["bound_fraction"] >= fronts.TARGET_FRACTION
+                       for c in read)  # fmt: skip
         spanned = [(b, c) for b, c in zip(fronts.TARGET_BUDGETS, grid, strict=True) if c]
         met = [b for b, c in spanned if c["bound_fraction"] >= fronts.TARGET_FRACTION]
         missing = [b for b, c in zip(fronts.TARGET_BUDGETS, grid, strict=True) if c is None]
@@ -333,6 +337,9 @@ def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
             text += "; missed at " + ", ".join(short)
         if missing:
             text += "; no P ≤ 10 run within " + ", ".join(f"{b:.2g}" for b in missing) + " V"
+        text += (f"; read on the interpolated envelopes instead: met at {met_read} of "
+                 f"{len(fronts.TARGET_BUDGETS)}, bound_fraction "
+                 + ", ".join("—" if c is None else f"{c['bound_fraction']:.2f}" for c in read))  # fmt: skip
         targets.append(text + ".")
     lines += ["", f"Target: bound_fraction ≥ {fronts.TARGET_FRACTION} for some causal family "
               "with P ≤ 10 at every budget of "
@@ -389,7 +396,7 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
     lines += preview_section(comparison, set_names)
     lines += learned_section(comparison, set_names)
     lines += ["Where the sweeps stopped (λ from 10 down, half a decade apart; LQG's effort "
-              "e from 1e−2 down, half a decade apart):", ""]  # fmt: skip
+              "e from 1e−2 down, a quarter decade apart; half with --quick):", ""]  # fmt: skip
     for s in comparison.sweeps:
         if s.knob_name != "lambda" and not s.family.startswith("lqg"):
             continue

@@ -67,7 +67,7 @@ DECLARED_PREVIEW: dict[str, int | None] = {
 PRIVILEGED_MULTIPLIERS = tuple(float(x) for x in np.logspace(-3.0, 2.0, 11))
 # LQG's effort e (1/V² per period and patch, the bound's unit), least voltage first, and
 # its filter's process noise σ_f, chosen on validation members by `train.lqg_design`.
-LQG_EFFORTS = tuple(float(x) for x in np.logspace(-2.0, -8.0, 13))
+LQG_EFFORTS = tuple(float(x) for x in np.logspace(-2.0, -8.0, 25))  # a quarter decade apart
 LQG_PREVIEWS = (0, 10)  # the headline previews P (MODEL.md §7)
 LQG_FORCE_NOISE = 1e-4
 

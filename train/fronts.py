@@ -313,16 +313,19 @@ def best_within_preview(
     previews: Mapping[str, int | None],
     max_preview: int,
     budgets: Sequence[float] = TARGET_BUDGETS,
+    interpolated: bool = False,
 ) -> list[dict[str, Any] | None]:
     """Per budget b, the family with the highest bound_fraction among the causal ones
     whose declared preview (`previews[family]`; None: unlimited, privileged; a family
     not listed is left out) is ≤ `max_preview`: {"family", "score", "budget",
     "bound_fraction"}, or None where no such family has a point within b.
 
-    Conservative, with no interpolation: a family's score at b is that of its best
-    envelope point that spends at most b (pooled v_rms ≤ b; a run that exists), and its
-    bound_fraction is taken against the floor at b itself, (1 − score)/(1 − floor(b)).
-    (Interpolating between sparse points can cross the floor, which no run can.)"""
+    By default conservative, with no interpolation: a family's score at b is that of its
+    best envelope point that spends at most b (pooled v_rms ≤ b; a run that exists), and
+    its bound_fraction is taken against the floor at b itself, (1 − score)/(1 − floor(b)).
+    `interpolated`: the envelope read at b (linear in log budget, `interpolate`) where
+    its range spans b — closer to a run at b on a dense knob grid, but between sparse
+    points it can cross the floor, which no run can."""
     out: list[dict[str, Any] | None] = []
     for b in budgets:
         best = None
@@ -330,14 +333,20 @@ def best_within_preview(
             preview = previews.get(s.family, -1)
             if preview is None or preview < 0 or preview > max_preview:
                 continue
-            within = [p for p in envelope(s.on(set_name)) if p.budget <= b * (1 + 1e-9)]
-            if not within:
-                continue
-            point = within[-1]  # the envelope's scores fall with the budget
-            score = float(np.mean(point.scores))
+            front = envelope(s.on(set_name))
+            if interpolated:
+                if not front or not front[0].budget <= b <= front[-1].budget:
+                    continue
+                score, at = float(np.mean(interpolate(front, b))), b
+            else:
+                within = [p for p in front if p.budget <= b * (1 + 1e-9)]
+                if not within:
+                    continue
+                point = within[-1]  # the envelope's scores fall with the budget
+                score, at = float(np.mean(point.scores)), point.budget
             fraction = bound_fraction(score, floor.floor_at(b), b)
             if best is None or fraction > best["bound_fraction"]:
-                best = {"family": s.family, "score": score, "budget": point.budget,
+                best = {"family": s.family, "score": score, "budget": at,
                         "bound_fraction": fraction}  # fmt: skip
         out.append(best)
     return out

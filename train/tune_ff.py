@@ -107,7 +107,7 @@ PREVIEWS = (0, 10)  # MODEL.md §7's headline previews, samples
 # sets (`--evaluate`, default artefact): pooled v_rms over the nominal sets 1.6 V (P = 0)
 # and 1.7 V (P = 10) at 0.1, about the canceller's (3.1 V on the paper circle), down to
 # 0.031 / 0.028 V at 1e3 and 0.016 V at 1e4.
-FF_EFFORTS = (0.1, 1.0, 10.0, 100.0, 1000.0, 1e4)
+FF_EFFORTS = tuple(float(x) for x in np.logspace(-1.0, 4.0, 11))  # half a decade apart
 START_SCALES = (0.0, 0.1, 0.25, 0.5, 1.0)  # canceller scales tried as the start
 TAPS_UNIT = 0.2  # Θ = TAPS_UNIT / (H + P + 1) · θ (`FFEMCTuning.tap_unit`)
 ARTEFACT = SETS / f"{CURRENT}_tuned_ff_emc.json"
