@@ -398,7 +398,7 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
     lines += ["Where the sweeps stopped (λ from 10 down, half a decade apart; LQG's effort "
               "e from 1e−2 down, a quarter decade apart; half with --quick):", ""]  # fmt: skip
     for s in comparison.sweeps:
-        if s.knob_name != "lambda" and not s.family.startswith("lqg"):
+        if s.knob_name != "lambda" and not s.family.startswith("lqg_p"):
             continue
         knob = "λ" if s.knob_name == "lambda" else "e"
         stop = ("no member diverged down to the grid's end" if s.first_diverged is None
