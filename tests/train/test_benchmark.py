@@ -60,7 +60,8 @@ def test_quick_benchmark_writes_every_output(run):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     fronts = list(csv.DictReader((out / "fronts.csv").open()))
     sets = {"paper_circle", "random_smooth", "point_to_point", "perturbed"}
-    for family in ("paper_emc", "imsc", "ff_emc", "tuned_emc", "ppo"):
+    for family in ("paper_emc", "imsc", "ff_emc", "tuned_emc", "ppo", "lqg_p0", "lqg_p10",
+                   "tuned_ff_emc_p0", "tuned_ff_emc_p10", "replay_emc", "lqg_full"):  # fmt: skip
         assert {r["set"] for r in fronts if r["controller"] == family} == sets, family
     lambdas = [float(r["knob"]) for r in fronts if r["controller"] == "paper_emc"]
     assert len(set(lambdas)) >= 5  # a λ sweep, not one point
@@ -69,6 +70,7 @@ def test_quick_benchmark_writes_every_output(run):
             assert 0 <= float(r["score_ci_low"]) <= float(r["score"]) <= float(r["score_ci_high"])
     assert "## Fronts across voltage budgets" in report and "runs checked" in report
     assert "## Compute budget" in report
+    assert "### Headline by declared preview P" in report and "Target: bound_fraction" in report
 
 
 def test_saved_agent_reproduces_the_benchmarks_numbers(run):
@@ -119,3 +121,25 @@ def test_a_test_member_in_training_is_refused():
     leaked = {"ppo": [{"config": {}}, {"config": {"env_kwargs": pool}}]}  # seed 1's pool
     with pytest.raises(ValueError, match="set 'training' is trajectory 1 of set 'test'"):
         check_test_members_unseen(suite, None, leaked)
+
+
+def test_a_tuned_artefact_that_saw_a_test_member_is_refused(tmp_path):
+    """`check_artefact_unseen` reads the tuned FIR artefact's recorded tuning trajectories
+    and refuses one that holds a test member's content hash (here the paper circle's)."""
+    from flexjax.trajectories import PaperCircle, trajectory_hash
+    from train.harness import HarnessConfig, make_suite
+    from train.testset import SETS
+
+    suite = make_suite(HarnessConfig(n_random_smooth=0, n_point_to_point=0, n_perturbed=0))
+
+    def artefact(hashes):
+        path = tmp_path / "ff.json"
+        entry = {"tuning": {"trajectory_hashes": {"train": hashes, "validation": ["0" * 16]}}}
+        path.write_text(json.dumps({"previews": {"0": {"1.0": entry}}}))
+        return path
+
+    assert benchmark.check_artefact_unseen(suite, artefact(["f" * 16])) == 2
+    with pytest.raises(ValueError, match="tuned on 1 test members"):
+        benchmark.check_artefact_unseen(suite, artefact([trajectory_hash(PaperCircle())]))
+    # The committed artefact passes against the frozen test set's circle.
+    assert benchmark.check_artefact_unseen(suite, SETS / "v1_tuned_ff_emc.json") > 0
