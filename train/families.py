@@ -157,13 +157,14 @@ def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
 
 
 def lqg_family(
-    suite: Any, preview: int = 0, force_noise: float | None = None
+    suite: Any, preview: int = 0, force_noise: float | None = None, modes: int | None = None
 ) -> Callable[[float], Any]:
     """`lqg` with declared preview P = `preview` at effort e (1/V² per period and patch,
     the bound's unit; one e for every member): the stationary LQG with preview of
     `flexjax.control.lqg`, designed on the nominal plant for the suite's objective and
-    sensor noise, with process noise `force_noise` (None: `LQG_FORCE_NOISE`); its
-    feedforward reads each member's planned motion (samples n … n+P).
+    sensor noise, with process noise `force_noise` (None: `LQG_FORCE_NOISE`) and `modes`
+    modelled modes (None: all simulated); its feedforward reads each member's planned
+    motion (samples n … n+P).
     Returns e → the `train.harness.Classical`. The model (one compilation of the
     kernel's period map) and the members' forcing are built once."""
     import jax
@@ -175,13 +176,14 @@ def lqg_family(
     c, p = suite.nominal, suite.params
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)  # the filter needs σ > 0
     force_noise = LQG_FORCE_NOISE if force_noise is None else force_noise
-    model = lqg_model(c, None, suite.config.weights)
+    model = lqg_model(c, modes, suite.config.weights)
     forcing: dict[str, Any] = {}
 
     def plans(s: Any) -> Any:
         if s.name not in forcing:
             per = [lqg_params(c, fj.sample_motion(t, p.geometry, p.dt, p.substeps), 1.0,
-                              preview=preview, sensor_noise=sensor_noise, model=model)
+                              preview=preview, modes=modes, sensor_noise=sensor_noise,
+                              model=model)
                    for t in s.trajectories]  # fmt: skip
             forcing[s.name] = (jnp.stack([x.w for x in per]), jnp.stack([x.w_held for x in per]))
         return forcing[s.name]
@@ -189,8 +191,8 @@ def lqg_family(
     def candidate(effort: float) -> Any:
         m_ff, k, kalman = lqg_gains(model, effort, preview, sensor_noise, force_noise)
         dtype = c.omega.dtype
-        shared = lqg_params(c, None, effort, preview=preview, sensor_noise=sensor_noise,
-                            model=model)  # fmt: skip
+        shared = lqg_params(c, None, effort, preview=preview, modes=modes,
+                            sensor_noise=sensor_noise, model=model)  # fmt: skip
         shared = shared.replace(k=jnp.asarray(k, dtype), kalman=jnp.asarray(kalman, dtype),
                                 m_ff=jnp.asarray(m_ff, dtype))  # fmt: skip
 
