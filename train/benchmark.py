@@ -539,9 +539,10 @@ def main(argv: list[str] | None = None) -> int:
         # artefact (the default profile) in every run; --retune tunes again into --out.
         from train import tune_ff
 
+        efforts = tune_ff.FF_EFFORTS[:: 2 if args.quick else 1]  # quick: a decade apart
         for preview in tune_ff.PREVIEWS:
             tuned_ff[f"tuned_ff_emc_p{preview}"] = tune_ff.tuned_ff_emc_candidates(
-                suite, preview, artefact=None if args.retune else tune_ff.ARTEFACT,
+                suite, preview, efforts, artefact=None if args.retune else tune_ff.ARTEFACT,
                 retune=args.retune, write=out / "tuned_ff_emc.json", log=log,
             )  # fmt: skip
         check_artefact_unseen(
@@ -594,12 +595,14 @@ def main(argv: list[str] | None = None) -> int:
     comparison = None
     if not args.no_fronts:
         cache = floor.cache_path(testset.CURRENT) if frozen else out / "bound.json"
-        # The quick profile reads LQG's and the privileged families' grids a decade apart.
-        step = 2 if args.quick else 1
+        # The quick profile thins the knob grids: LQG's effort and the allocated LQG's μ a
+        # decade apart, the privileged families' μ two decades apart.
+        step = 4 if args.quick else 1
         comparison = compare.run(
             suite, evaluation, seeds, cache, tuned_family, tuning or {}, log=log,
             tuned_ff=tuned_ff, lqg_efforts=families.LQG_EFFORTS[::step],
             privileged_multipliers=families.PRIVILEGED_MULTIPLIERS[::step],
+            lqg_multipliers=families.LQG_MULTIPLIERS[::step],
         )  # fmt: skip
 
     studied = None

@@ -78,6 +78,7 @@ def run(
     lqg_efforts: Sequence[float] = families.LQG_EFFORTS,
     tuned_ff: Mapping[str, Mapping[float, Any]] | None = None,
     privileged_multipliers: Sequence[float] = families.PRIVILEGED_MULTIPLIERS,
+    lqg_multipliers: Sequence[float] = families.LQG_MULTIPLIERS,
 ) -> Comparison:
     """The bound of every set, the λ sweeps of paper EMC and IMSC, the feedforward's κ
     sweep, LQG with preview (P = 0 and 10) over its effort, the privileged replay of the
@@ -103,6 +104,7 @@ def run(
         + len(families.FF_SCALES)
         + len(families.LQG_PREVIEWS) * len(lqg_efforts)
         + 2 * len(privileged_multipliers)
+        + len(lqg_multipliers)
         + sum(len(v) for v in (tuned_ff or {}).values())
         + len(tuned)
         + sum(len(seeds) for seeds in extra.values())
@@ -138,7 +140,15 @@ def run(
             name, "effort", lqg_efforts,
             lambda e, make=make, name=name: score(make(e), f"{name}@{e:g}"), bounds, log=log,
         ))  # fmt: skip
-    for name, make in families.horizon_families(suite).items():  # privileged: the whole plan
+    problems = families.nominal_problems(suite)  # shared by the privileged families
+    allocated = families.lqg_allocated_family(suite, 10, problems)  # privileged: the plan's loss
+    sweeps.append(fronts.sweep(
+        "lqg_p10_allocated", "multiplier", lqg_multipliers,
+        lambda mu: score(allocated(mu), f"lqg_p10_allocated@{mu:g}"), bounds, log=log,
+    ))  # fmt: skip
+    for name, make in families.horizon_families(
+        suite, problems
+    ).items():  # privileged: the whole plan
         sweeps.append(fronts.sweep(
             name, "multiplier", privileged_multipliers,
             lambda mu, make=make, name=name: score(make(mu), f"{name}@{mu:g}"), bounds, log=log,
@@ -396,7 +406,7 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
     lines += preview_section(comparison, set_names)
     lines += learned_section(comparison, set_names)
     lines += ["Where the sweeps stopped (λ from 10 down, half a decade apart; LQG's effort "
-              "e from 1e−2 down, a quarter decade apart; half with --quick):", ""]  # fmt: skip
+              "e from 1e−2 down, a quarter decade apart; a decade with --quick):", ""]  # fmt: skip
     for s in comparison.sweeps:
         if s.knob_name != "lambda" and not s.family.startswith("lqg_p"):
             continue

@@ -40,13 +40,16 @@ __all__ = [
     "LQG_EFFORTS",
     "LQG_FORCE_NOISE",
     "LQG_PREVIEWS",
+    "LQG_MULTIPLIERS",
     "PRIVILEGED_MULTIPLIERS",
     "feedforward_family",
     "horizon_families",
+    "nominal_problems",
     "TUNING_EFFORTS",
     "lambda_candidate",
     "lambda_family",
     "load_tuned",
+    "lqg_allocated_family",
     "lqg_family",
     "tuned_candidates",
     "tuned_path",
@@ -62,14 +65,16 @@ TUNING_EFFORTS = (0.1, 100.0, 1000.0, 10000.0)  # the first is the objective's d
 DECLARED_PREVIEW: dict[str, int | None] = {
     "paper_emc": 0, "imsc": 0, "ff_emc": 0, "tuned_emc": 0, "lqg_p0": 0, "lqg_p10": 10,
     "tuned_ff_emc_p0": 0, "tuned_ff_emc_p10": 10, "ppo": 0,
-    "replay_emc": None, "lqg_full": None,
+    "replay_emc": None, "lqg_full": None, "lqg_p10_allocated": None,
 }  # fmt: skip
-PRIVILEGED_MULTIPLIERS = tuple(float(x) for x in np.logspace(-3.0, 2.0, 11))
+PRIVILEGED_MULTIPLIERS = tuple(float(x) for x in np.logspace(2.0, -3.0, 11))
 # LQG's effort e (1/V² per period and patch, the bound's unit), least voltage first, and
 # its filter's process noise σ_f, chosen on validation members by `train.lqg_design`.
 LQG_EFFORTS = tuple(float(x) for x in np.logspace(-2.0, -8.0, 25))  # a quarter decade apart
 LQG_PREVIEWS = (0, 10)  # the headline previews P (MODEL.md §7)
 LQG_FORCE_NOISE = 1e-4
+# The allocated LQG's set multiplier μ (per V²), a quarter decade apart, least voltage first.
+LQG_MULTIPLIERS = tuple(float(x) for x in np.logspace(2.0, -3.0, 21))
 
 
 def lambda_family(
@@ -211,7 +216,78 @@ def lqg_family(
     return candidate
 
 
-def horizon_families(suite: Any) -> dict[str, Callable[[float], Any]]:
+def nominal_problems(suite: Any) -> Callable[[Any], list[Any]]:
+    """s → each member's `flexjax.control.horizon.HorizonProblem` on the nominal plant
+    along its planned motion (the kernel's period maps; built once per set)."""
+    import flexjax as fj
+    from flexjax.control.horizon import horizon_problem
+
+    c, p = suite.nominal, suite.params
+    problems: dict[str, list[Any]] = {}
+
+    def members(s: Any) -> list[Any]:
+        if s.name not in problems:
+            problems[s.name] = [
+                horizon_problem(c, fj.rigid_drive(fj.sample_motion(t, p.geometry, p.dt, p.substeps), c),
+                                None, suite.config.weights)
+                for t in s.trajectories
+            ]  # fmt: skip
+        return problems[s.name]
+
+    return members
+
+
+def lqg_allocated_family(
+    suite: Any, preview: int = 10, problems: Callable[[Any], list[Any]] | None = None
+) -> Callable[[float], Any]:
+    """`lqg_family` with the bound's allocation of effort over the members, at a set
+    multiplier μ (per V²): member i's effort e_i = μ · loss_vib_none,i / n_i, the
+    floor's own weights, with loss_vib_none,i of the member's whole plan on the nominal
+    plant. Privileged (it knows the whole plan's uncontrolled loss; its gains are still
+    the causal LQG's with preview P): it shows how much of a set's shortfall is the
+    allocation of voltage between members rather than the controller.
+    `problems`: a shared `nominal_problems(suite)` (None: built here)."""
+    import jax
+
+    import flexjax as fj
+    from flexjax.control.lqg import lqg, lqg_gains, lqg_model, lqg_params
+    from train.harness import Classical
+
+    c, p = suite.nominal, suite.params
+    sensor_noise = max(float(suite.config.sensor_noise), 1e-4)
+    model = lqg_model(c, None, suite.config.weights)
+    members = nominal_problems(suite)
+
+    forcing: dict[str, list[Any]] = {}
+
+    def plans(s: Any) -> list[Any]:  # each member's LQG params with its forcing, once
+        if s.name not in forcing:
+            forcing[s.name] = [lqg_params(c, fj.sample_motion(t, p.geometry, p.dt, p.substeps),
+                                          1.0, preview=preview, sensor_noise=sensor_noise,
+                                          force_noise=LQG_FORCE_NOISE, model=model)
+                               for t in s.trajectories]  # fmt: skip
+        return forcing[s.name]
+
+    def candidate(multiplier: float) -> Any:
+        def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
+            per = []
+            for base, q in zip(plans(s), members(s), strict=True):
+                m_ff, k, kalman = lqg_gains(model, q.effort(multiplier), preview, sensor_noise,
+                                            LQG_FORCE_NOISE)  # fmt: skip
+                dtype = base.k.dtype
+                per.append(base.replace(k=jnp.asarray(k, dtype), m_ff=jnp.asarray(m_ff, dtype),
+                                        kalman=jnp.asarray(kalman, dtype)))  # fmt: skip
+            stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+            return stack(per), stack([x.init_state() for x in per])
+
+        return Classical(lqg, None, None, privileged=True, member_inputs=member_inputs)
+
+    return candidate
+
+
+def horizon_families(
+    suite: Any, problems: Callable[[Any], list[Any]] | None = None
+) -> dict[str, Callable[[float], Any]]:
     """The two privileged families on the whole known trajectory, designed on the nominal
     plant (`flexjax.control.horizon`), at a set multiplier μ (per V², the bound's floor
     unit: member i's effort e_i = μ · loss_vib_none,i / n_i of the nominal problem):
@@ -223,36 +299,26 @@ def horizon_families(suite: Any) -> dict[str, Callable[[float], Any]]:
       is the bound's optimum itself.
 
     Returns name → (μ → `train.harness.Classical`, privileged). Each member's problem
-    (the kernel's period maps along its nominal drive) is built once per set."""
+    (the kernel's period maps along its nominal drive) is built once per set
+    (`problems`: a shared `nominal_problems(suite)`; None: built here)."""
     import jax
 
-    import flexjax as fj
     from flexjax.control.horizon import (
         horizon_gains,
         horizon_lqg,
         horizon_lqg_params,
-        horizon_problem,
         replay,
     )
     from flexjax.control.lqg import lqg_model
     from flexjax.presets import SIMULATION_WEIGHTING
     from train.harness import Classical
 
-    c, p = suite.nominal, suite.params
+    c = suite.nominal
     weights = suite.config.weights
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)
     feedback = lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
     model = lqg_model(c, None, weights)
-    problems: dict[str, list[Any]] = {}
-
-    def members(s: Any) -> list[Any]:
-        if s.name not in problems:
-            problems[s.name] = [
-                horizon_problem(c, fj.rigid_drive(fj.sample_motion(t, p.geometry, p.dt, p.substeps), c),
-                                None, weights)
-                for t in s.trajectories
-            ]  # fmt: skip
-        return problems[s.name]
+    members = nominal_problems(suite) if problems is None else problems
 
     def stack(trees: list[Any]) -> Any:
         return jax.tree.map(lambda *x: jnp.stack(x), *trees)

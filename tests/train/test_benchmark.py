@@ -61,7 +61,8 @@ def test_quick_benchmark_writes_every_output(run):
     fronts = list(csv.DictReader((out / "fronts.csv").open()))
     sets = {"paper_circle", "random_smooth", "point_to_point", "perturbed"}
     for family in ("paper_emc", "imsc", "ff_emc", "tuned_emc", "ppo", "lqg_p0", "lqg_p10",
-                   "tuned_ff_emc_p0", "tuned_ff_emc_p10", "replay_emc", "lqg_full"):  # fmt: skip
+                   "tuned_ff_emc_p0", "tuned_ff_emc_p10", "replay_emc", "lqg_full",
+                   "lqg_p10_allocated"):  # fmt: skip
         assert {r["set"] for r in fronts if r["controller"] == family} == sets, family
     lambdas = [float(r["knob"]) for r in fronts if r["controller"] == "paper_emc"]
     assert len(set(lambdas)) >= 5  # a λ sweep, not one point
