@@ -161,6 +161,18 @@ def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
     return candidate
 
 
+def lqg_set_forcing(suite: Any, s: Any, modes: int | None = None) -> tuple[Any, Any]:
+    """(w (B, N_c + 1, 3, 2r), w̃ (B, N_c + 1, 3, 2r)): `flexjax.control.lqg.plan_forcing`
+    of each member of set `s`, from its planned motion on the suite's nominal plant."""
+    import flexjax as fj
+    from flexjax.control.lqg import plan_forcing
+
+    c, p = suite.nominal, suite.params
+    per = [plan_forcing(c, fj.sample_motion(t, p.geometry, p.dt, p.substeps), modes)
+           for t in s.trajectories]  # fmt: skip
+    return jnp.stack([w for w, _ in per]), jnp.stack([h for _, h in per])
+
+
 def lqg_family(
     suite: Any, preview: int = 0, force_noise: float | None = None, modes: int | None = None
 ) -> Callable[[float], Any]:
@@ -174,11 +186,10 @@ def lqg_family(
     kernel's period map) and the members' forcing are built once."""
     import jax
 
-    import flexjax as fj
-    from flexjax.control.lqg import LQGState, lqg, lqg_gains, lqg_model, lqg_params
+    from flexjax.control.lqg import LQGState, lqg, lqg_model, lqg_params
     from train.harness import Classical
 
-    c, p = suite.nominal, suite.params
+    c = suite.nominal
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)  # the filter needs σ > 0
     force_noise = LQG_FORCE_NOISE if force_noise is None else force_noise
     model = lqg_model(c, modes, suite.config.weights)
@@ -186,20 +197,13 @@ def lqg_family(
 
     def plans(s: Any) -> Any:
         if s.name not in forcing:
-            per = [lqg_params(c, fj.sample_motion(t, p.geometry, p.dt, p.substeps), 1.0,
-                              preview=preview, modes=modes, sensor_noise=sensor_noise,
-                              model=model)
-                   for t in s.trajectories]  # fmt: skip
-            forcing[s.name] = (jnp.stack([x.w for x in per]), jnp.stack([x.w_held for x in per]))
+            forcing[s.name] = lqg_set_forcing(suite, s, model.modes)
         return forcing[s.name]
 
     def candidate(effort: float) -> Any:
-        m_ff, k, kalman = lqg_gains(model, effort, preview, sensor_noise, force_noise)
-        dtype = c.omega.dtype
         shared = lqg_params(c, None, effort, preview=preview, modes=modes,
-                            sensor_noise=sensor_noise, model=model)  # fmt: skip
-        shared = shared.replace(k=jnp.asarray(k, dtype), kalman=jnp.asarray(kalman, dtype),
-                                m_ff=jnp.asarray(m_ff, dtype))  # fmt: skip
+                            sensor_noise=sensor_noise, force_noise=force_noise,
+                            model=model)  # fmt: skip
 
         def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
             w, w_held = plans(s)
@@ -249,36 +253,30 @@ def lqg_allocated_family(
     `problems`: a shared `nominal_problems(suite)` (None: built here)."""
     import jax
 
-    import flexjax as fj
-    from flexjax.control.lqg import lqg, lqg_gains, lqg_model, lqg_params
+    from flexjax.control.lqg import lqg, lqg_model, lqg_params
     from train.harness import Classical
 
-    c, p = suite.nominal, suite.params
+    c = suite.nominal
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)
     model = lqg_model(c, None, suite.config.weights)
     members = nominal_problems(suite)
 
-    forcing: dict[str, list[Any]] = {}
+    forcing: dict[str, tuple[Any, Any]] = {}
 
-    def plans(s: Any) -> list[Any]:  # each member's LQG params with its forcing, once
+    def plans(s: Any) -> tuple[Any, Any]:
         if s.name not in forcing:
-            forcing[s.name] = [lqg_params(c, fj.sample_motion(t, p.geometry, p.dt, p.substeps),
-                                          1.0, preview=preview, sensor_noise=sensor_noise,
-                                          force_noise=LQG_FORCE_NOISE, model=model)
-                               for t in s.trajectories]  # fmt: skip
+            forcing[s.name] = lqg_set_forcing(suite, s, model.modes)
         return forcing[s.name]
 
     def candidate(multiplier: float) -> Any:
         def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
-            per = []
-            for base, q in zip(plans(s), members(s), strict=True):
-                m_ff, k, kalman = lqg_gains(model, q.effort(multiplier), preview, sensor_noise,
-                                            LQG_FORCE_NOISE)  # fmt: skip
-                dtype = base.k.dtype
-                per.append(base.replace(k=jnp.asarray(k, dtype), m_ff=jnp.asarray(m_ff, dtype),
-                                        kalman=jnp.asarray(kalman, dtype)))  # fmt: skip
+            per = [lqg_params(c, None, q.effort(multiplier), preview=preview,
+                              sensor_noise=sensor_noise, force_noise=LQG_FORCE_NOISE,
+                              model=model)
+                   for q in members(s)]  # fmt: skip
+            w, w_held = plans(s)
             stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
-            return stack(per), stack([x.init_state() for x in per])
+            return stack(per).replace(w=w, w_held=w_held), stack([x.init_state() for x in per])
 
         return Classical(lqg, None, None, privileged=True, member_inputs=member_inputs)
 

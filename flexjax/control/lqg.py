@@ -102,6 +102,7 @@ __all__ = [
     "lqg_model",
     "lqg_params",
     "period_forcing",
+    "plan_forcing",
     "solve_dare",
 ]
 
@@ -345,6 +346,22 @@ def held_forcing(
     return jnp.einsum("lsr,nlr->nls", gamma, force)
 
 
+def plan_forcing(
+    constants: ModelConstants, motion: SampledMotion | None, modes: int | None = None
+) -> tuple[Array, Array]:
+    """(w (N_c + 1, 3, 2r), w̃ (N_c + 1, 3, 2r)): the plan's period forcing with a zero
+    row appended (after the end) and its held sample forcing, as `LQG.w` / `LQG.w_held`
+    (one zero row each when `motion` is None: no feedforward)."""
+    r = constants.r_sim if modes is None else modes
+    dtype = constants.omega.dtype
+    if motion is None:
+        zero = jnp.zeros((1, N_LINKS, 2 * r), dtype)
+        return zero, zero
+    w = period_forcing(constants, rigid_drive(motion, constants), r)
+    w = jnp.concatenate([w, jnp.zeros_like(w[:1])])
+    return w, held_forcing(constants, motion, r).astype(dtype)
+
+
 def lqg_params(
     constants: ModelConstants,
     motion: SampledMotion | None,
@@ -376,14 +393,8 @@ def lqg_params(
         raise ValueError(f"preview must be an int ≥ 0, got {preview!r}")
     model = lqg_model(constants, modes, weights) if model is None else model
     m_ff, k, l = lqg_gains(model, effort, preview, sensor_noise, force_noise)  # noqa: E741
-    r = model.modes
+    w, w_held = plan_forcing(constants, motion, model.modes)
     dtype = constants.omega.dtype
-    if motion is None:
-        w = w_held = jnp.zeros((1, N_LINKS, 2 * r), dtype)
-    else:
-        w = period_forcing(constants, rigid_drive(motion, constants), r)
-        w = jnp.concatenate([w, jnp.zeros_like(w[:1])])
-        w_held = held_forcing(constants, motion, r).astype(dtype)
 
     def arr(x):
         return jnp.asarray(x, dtype)
