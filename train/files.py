@@ -10,7 +10,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write", "plain", "write_json", "write_text"]
+__all__ = ["ARTEFACTS", "atomic_write", "plain", "write_json", "write_text"]
+
+# The committed artefacts: the frozen test sets, the bound's cache, tuned gains and taps.
+ARTEFACTS = Path(__file__).resolve().parent / "benchmark_sets"
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)

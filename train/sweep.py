@@ -26,6 +26,19 @@ import sys
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh
+
+import flexjax
+from flexjax.control import emc_gains, modal_feedback
+from flexjax.metrics import find_divergence
+from flexjax.params import PlantParams
+from flexjax.plant import patch_deflection
+from flexjax.presets import PAPER_RATIOS
+from flexjax.rollout import rollout_batch
+
 DEFAULT_OUT = "results/sweep/sweep.csv"
 COLUMNS = (
     "point", "chunk", "weighting", "v_saturation", "frequency_error",
@@ -73,7 +86,6 @@ def sweep_points(args) -> list[tuple[float, float, float]]:
     if min(weightings) <= 0 or min(saturations) <= 0 or min(errors) <= -1:
         raise SystemExit("error: λ and saturations must be > 0 and frequency errors > -1")
     if args.random:
-        import numpy as np
 
         rng = np.random.default_rng(args.seed)
         log_w = rng.uniform(math.log(min(weightings)), math.log(max(weightings)), args.random)
@@ -135,20 +147,9 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["XLA_FLAGS"] = (
             f"{flags} --xla_force_host_platform_device_count={args.devices}".strip()
         )
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from jax.sharding import Mesh
 
     # A script may set JAX's configuration; the library never does.
     jax.config.update("jax_enable_x64", True)
-    import flexjax
-    from flexjax.control import emc_gains, modal_feedback
-    from flexjax.metrics import find_divergence
-    from flexjax.params import PlantParams
-    from flexjax.plant import patch_deflection
-    from flexjax.presets import PAPER_RATIOS
-    from flexjax.rollout import rollout_batch
 
     points = sweep_points(args)
     devices = jax.devices()

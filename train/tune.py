@@ -49,357 +49,34 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
-from flexjax.metrics import METRIC_KEYS
+import flexjax
+from flexjax.gains_file import save_gains
+from flexjax.objective import ObjectiveWeights
+from flexjax.trajectories import describe_trajectory
+from flexjax.tuning import EMCTuning, IMSCTuning, OptimizerConfig, WeightingTuning
 
-__all__ = [
-    "CONTROLLER_NAMES",
-    "DEFAULT_OUT",
-    "Profile",
-    "PROFILES",
-    "bench_keys",
-    "build_batches",
-    "build_parser",
-    "build_problem",
-    "evaluate",
-    "held_out_suite",
-    "main",
-    "markdown_table",
-    "split_trajectories",
-    "tune_gains",
-]
+from .learners.emc import (
+    PROFILES,
+    Profile,
+    build_problem,
+    evaluate_held_out,
+    held_out_json,
+    held_out_suite,
+    markdown_table,
+    tune_gains,
+    write_loss_curve,
+)
 
 DEFAULT_OUT = "results/tune/gains.json"
-CONTROLLER_NAMES = ("paper_emc", "imsc", "tuned_emc")
-TABLE_KEYS = ("loss", *METRIC_KEYS)
-
-
-@dataclasses.dataclass(frozen=True)
-class Profile:
-    """Sizes of one run: scenarios × plant draws per set, horizon, optimizer."""
-
-    horizon_s: float
-    rest_s: float
-    train_scenarios: int
-    train_plants: int
-    validation_scenarios: int
-    validation_plants: int
-    test_scenarios: int
-    test_plants: int
-    steps: int
-    learning_rate: float
-    eval_every: int
-    patience: int
-    checkpoint_every: int | None
-
-
-PROFILES = {
-    "default": Profile(
-        horizon_s=1.3,
-        rest_s=0.3,
-        train_scenarios=12,
-        train_plants=2,
-        validation_scenarios=6,
-        validation_plants=2,
-        test_scenarios=8,
-        test_plants=2,
-        steps=50,
-        learning_rate=0.1,
-        eval_every=5,
-        patience=4,
-        checkpoint_every=50,
-    ),
-    "quick": Profile(
-        horizon_s=0.5,
-        rest_s=0.2,
-        train_scenarios=4,
-        train_plants=1,
-        validation_scenarios=2,
-        validation_plants=1,
-        test_scenarios=3,
-        test_plants=1,
-        steps=6,
-        learning_rate=0.1,
-        eval_every=2,
-        patience=2,
-        checkpoint_every=50,
-    ),
-}
-
-
-# --------------------------------------------------------------------------- setup
-
-
-@dataclasses.dataclass
-class Problem:
-    """Everything a run needs, built once."""
-
-    params: Any  # PlantParams
-    constants: Any  # ModelConstants, nominal
-    paper_emc: Any  # ModalGains
-    paper_ratios: np.ndarray  # (3, r_ctrl)
-    imsc: Any  # ModalGains
-    batches: dict[str, Any]  # "train", "validation", "test" → RobustBatch
-    members: dict[str, list]  # same keys → list[Member]
-    trajectories: dict[str, list]  # same keys → trajectories
-    hashes: dict[str, list[str]]  # same keys → trajectory content hashes (disjoint)
-    mix: Any  # TrajectoryMix
-    spread: Any  # PlantSpread
-
-
-def _sizes(profile: Profile) -> dict[str, tuple[int, int]]:
-    """Split name → (trajectories, plant draws) of `profile`."""
-    return {
-        "train": (profile.train_scenarios, profile.train_plants),
-        "validation": (profile.validation_scenarios, profile.validation_plants),
-        "test": (profile.test_scenarios, profile.test_plants),
-    }
-
-
-def split_trajectories(profile: Profile, seed: int) -> dict[str, list]:
-    """The trajectories of the training, validation and test sets of `profile`: draws of
-    the sampler's split of that name with `seed` (`TrajectoryMix` with the profile's
-    rest)."""
-    from flexjax.trajectories import TrajectoryMix, sample_trajectories
-
-    mix = TrajectoryMix(rest_s=profile.rest_s)
-    return {
-        name: sample_trajectories(name, seed, n_trajectories, profile.horizon_s, mix)
-        for name, (n_trajectories, _) in _sizes(profile).items()
-    }
-
-
-def build_batches(
-    profile: Profile, seed: int, params: Any, constants: Any
-) -> tuple[dict[str, Any], dict[str, list], dict[str, list], dict[str, list[str]]]:
-    """The training, validation and test batches of `profile` for the plant `constants`
-    (of `params`): the trajectories of `split_trajectories`, times plant draws of
-    `flexjax.randomize` (MODEL.md §5's spread), half the members disturbed. Raises
-    ValueError if two sets share a trajectory (content hashes)."""
-    from flexjax.randomize import PlantSpread, draw_many
-    from flexjax.trajectories import check_disjoint
-    from flexjax.tuning import InitialDisturbance, build_batch
-
-    trajectories = split_trajectories(profile, seed)
-    batches, members = {}, {}
-    for index, (name, (_, n_plants)) in enumerate(_sizes(profile).items()):
-        key = jax.random.fold_in(jax.random.key(seed), index)
-        plants = draw_many(key, constants, n_plants, PlantSpread())
-        batches[name], members[name] = build_batch(
-            params.geometry, constants, trajectories[name], plants, seed * 3 + index,
-            profile.horizon_s, InitialDisturbance(),
-        )  # fmt: skip
-    hashes = check_disjoint(trajectories)
-    return batches, members, trajectories, hashes
-
-
-def build_problem(profile: Profile, seed: int) -> Problem:
-    """The nominal plant (the paper-simulation preset: 10 kHz, ideal velocity), the
-    starting gains and the three batches."""
-    import flexjax as fj
-    from flexjax.control.emc import imsc_gains
-    from flexjax.presets import SIMULATION_WEIGHTING, paper_simulation_emc
-    from flexjax.randomize import PlantSpread
-    from flexjax.trajectories import TrajectoryMix
-
-    params = fj.preset("paper-simulation")
-    constants = fj.model_constants(params)
-    r_ctrl = params.modal.r_ctrl
-    motion = fj.sample_motion(fj.PaperCircle(), params.geometry, params.dt, params.substeps)
-    paper_emc, ratios = paper_simulation_emc(constants, fj.rigid_drive(motion, constants), r_ctrl)
-    imsc = imsc_gains(constants, r_ctrl, SIMULATION_WEIGHTING)
-    batches, members, trajectories, hashes = build_batches(profile, seed, params, constants)
-    return Problem(
-        params, constants, paper_emc, np.asarray(ratios), imsc, batches, members, trajectories,
-        hashes, TrajectoryMix(rest_s=profile.rest_s), PlantSpread(),
-    )  # fmt: skip
-
-
-def tune_gains(
-    profile: Profile,
-    batches: dict[str, Any],
-    start: Any,
-    parametrisation: Any,
-    weights: Any,
-    config: Any,
-    mesh: Any = None,
-    callback: Any = None,
-):
-    """Adam on the training batch's mean loss from the gains `start`, early stopping on
-    the validation batch's (`flexjax.tuning.optimize`). Returns the tuned gains and the
-    `OptimizationResult`."""
-    from flexjax.tuning import make_loss, optimize, shard_batch
-
-    loss = make_loss(parametrisation, start, weights, profile.checkpoint_every, mesh=mesh)
-    train, validation = batches["train"], batches["validation"]
-    if mesh is not None:
-        train, validation = shard_batch(train, mesh), shard_batch(validation, mesh)
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
-    forward = jax.jit(loss)
-    result = optimize(
-        lambda p: value_and_grad(p, train),
-        parametrisation.init(start),
-        config,
-        validate=lambda p: forward(p, validation),
-        callback=callback,
-    )
-    return parametrisation.gains(result.params, start), result
-
-
-# --------------------------------------------------------------------------- evaluation
-
-
-def held_out_suite(problem: Problem, weights: Any) -> Any:
-    """The test batch as a `train.harness` suite of one set, "held_out" (its members
-    start from their drawn disturbances), so that the one evaluator scores it."""
-    from flexjax.control import modal_filter_matrix
-    from train.harness import HarnessConfig, MemberSet, Suite
-
-    params, batch = problem.params, problem.batches["test"]
-    members = problem.members["test"]
-    config = HarnessConfig(
-        control_period=params.control_period, dt=params.dt, r_sim=params.modal.r_sim,
-        saturation=params.v_saturation, r_ctrl=params.modal.r_ctrl, weights=weights,
-    )  # fmt: skip
-    trajectories = [problem.trajectories["test"][m.trajectory] for m in members]
-    held_out = MemberSet(
-        name="held_out",
-        trajectories=trajectories,
-        constants=batch.constants,
-        perturbed=True,
-        motion_end_s=np.asarray([m.motion_end_s for m in members]),
-        n_samples=batch.n_samples,
-        reset_keys=jax.random.split(jax.random.PRNGKey(0), batch.size),
-        initial_state=batch.initial_state,
-    )
-    r_ctrl = params.modal.r_ctrl
-    return Suite(
-        config=config,
-        params=params,
-        nominal=problem.constants,
-        sets=[held_out],
-        drives={"held_out": batch.drive},
-        modal_filter=np.asarray(modal_filter_matrix(problem.constants, r_ctrl)),
-    )
-
-
-def evaluate(controllers: dict[str, Any], suite: Any, mesh: Any = None) -> dict[str, dict]:
-    """Metrics (MODEL.md §7) and `loss` of each controller (ModalGains) on the suite of
-    `held_out_suite`, by `train.harness.evaluate` (references from "none" on the same
-    members), summarised over the members (mean and KEY.std)."""
-    from flexjax.control import modal_feedback
-    from train.harness import Classical
-    from train.harness import evaluate as harness_evaluate
-
-    candidates = {
-        name: Classical(modal_feedback, gains, gains.init_state())
-        for name, gains in controllers.items()
-    }
-    evaluation = harness_evaluate(suite, candidates, mesh=mesh)
-    return {name: evaluation.summary(name, ("held_out",)) for name in controllers}
-
-
-def _fmt(value: float | None) -> str:
-    if value is None:
-        return "—"
-    if math.isinf(value):
-        return "inf"
-    return f"{value:.4g}"
-
-
-def markdown_table(
-    table: dict[str, dict[str, Any]], keys=TABLE_KEYS, tuned: str = "tuned_emc"
-) -> str:
-    """Rows: metric keys; columns: controllers, as mean ± std, then `tuned` vs paper EMC."""
-    names = list(table)
-    lines = [
-        "| metric | " + " | ".join(names) + f" | {tuned} vs paper_emc |",
-        "|---" * (len(names) + 2) + "|",
-    ]
-    for key in keys:
-        cells = []
-        for name in names:
-            mean, std = table[name].get(key), table[name].get(f"{key}.std")
-            cells.append(
-                _fmt(mean) if std is None or mean is None else f"{_fmt(mean)} ± {_fmt(std)}"
-            )
-        a, b = table.get("paper_emc", {}).get(key), table.get(tuned, {}).get(key)
-        change = "—"
-        if a is not None and b is not None and math.isfinite(a) and math.isfinite(b) and a != 0:
-            change = f"{100 * (b - a) / abs(a):+.1f} %"
-        lines.append(f"| `{key}` | " + " | ".join(cells) + f" | {change} |")
-    n = {name: (table[name]["n_runs"], table[name]["n_diverged"]) for name in names}
-    lines.append("")
-    lines.append(
-        "held-out members (runs / diverged): "
-        + ", ".join(f"{k} {r}/{d}" for k, (r, d) in n.items())
-    )
-    return "\n".join(lines)
-
-
-def _json_value(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return "inf" if value > 0 else "-inf" if value < 0 else "nan"
-    return value
-
-
-def held_out_json(table: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """{"held_out": {NAME: {METRIC: value}}}: headline keys, their .std, n_runs, n_diverged."""
-    keys = TABLE_KEYS
-    out = {}
-    for name, summary in table.items():
-        row = {}
-        for key in keys:
-            row[key] = _json_value(summary.get(key))
-            row[f"{key}.std"] = _json_value(summary.get(f"{key}.std"))
-        row["n_runs"] = summary["n_runs"]
-        row["n_diverged"] = summary["n_diverged"]
-        out[name] = row
-    return {"held_out": out}
-
-
-def write_loss_curve(result, path: Path, title: str) -> Path:
-    """Training loss per step, validation loss at its evaluations, rejected steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    steps = [0] + [r.step for r in result.history if r.accepted]
-    losses = [result.initial_loss] + [r.loss for r in result.history if r.accepted]
-    ax.plot(steps, losses, "C0.-", lw=1, ms=3, label="training loss")
-    val = [(0, result.initial_validation)] if result.initial_validation is not None else []
-    val += [(r.step, r.validation) for r in result.history if r.validation is not None]
-    if val:
-        ax.plot(*zip(*val, strict=True), "C1o-", ms=4, label="validation loss")
-    for r in result.rejected:
-        ax.axvline(r.step, color="C3", lw=0.8, ls=":")
-    if result.rejected:
-        ax.plot([], [], color="C3", ls=":", label="rejected step (non-finite)")
-    ax.axvline(
-        result.best_step, color="k", lw=0.8, ls="--", label=f"best (step {result.best_step})"
-    )
-    ax.set_yscale("log")
-    ax.set_xlabel("Adam step")
-    ax.set_ylabel("loss (flexjax.objective, mean over batch)")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 # --------------------------------------------------------------------------- CLI
@@ -469,7 +146,6 @@ def _force_host_devices(n: int) -> None:
 def _mesh(devices_wanted: int):
     """A 1-D "batch" mesh of every local device, or None with one device. Raises
     ValueError when `--devices` asked for a count JAX did not start with."""
-    from jax.sharding import Mesh
 
     devices = jax.devices()
     if devices_wanted and len(devices) != devices_wanted:
@@ -499,7 +175,6 @@ def _profile(args) -> Profile:
 
 
 def _parametrisation(name: str, ratios: np.ndarray):
-    from flexjax.tuning import EMCTuning, IMSCTuning, WeightingTuning
 
     if name == "emc":
         return EMCTuning()
@@ -534,11 +209,6 @@ def main(argv: list[str] | None = None) -> int:
         _force_host_devices(args.devices)
     # A script may set JAX's configuration; the library never does (MODEL.md §9).
     jax.config.update("jax_enable_x64", True)
-    import flexjax
-    from flexjax.gains_file import save_gains
-    from flexjax.objective import ObjectiveWeights
-    from flexjax.trajectories import describe_trajectory
-    from flexjax.tuning import OptimizerConfig
 
     try:
         mesh = _mesh(args.devices)
@@ -620,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     test = problem.batches["test"]
     tuned_name = f"tuned_{args.parametrisation}"  # tuned_emc by default
     controllers = {"paper_emc": problem.paper_emc, "imsc": problem.imsc, tuned_name: tuned}
-    table = evaluate(controllers, held_out_suite(problem, weights), mesh)
+    table = evaluate_held_out(controllers, held_out_suite(problem, weights), mesh)
 
     configuration = {
         "command": "python -m train.tune " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -675,128 +345,6 @@ def main(argv: list[str] | None = None) -> int:
         f"runtime {elapsed:.1f} s (optimisation {tune_s:.1f} s), flexjax {flexjax.__version__}"
     )
     return 0
-
-
-# --------------------------------------------------------------------------- benchmark
-
-
-def _bench_problem(horizon_s: float, batch: int, seed: int = 0):
-    """The benchmark's robust batch: one paper-circle drive (shared, nominal forcing),
-    `batch` plant draws and initial disturbances; EMC with the paper's ratios (22)."""
-    import flexjax as fj
-    from flexjax.control.emc import emc_gains
-    from flexjax.plant import PlantState
-    from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
-    from flexjax.randomize import draw_many
-    from flexjax.tuning import RobustBatch
-
-    params = fj.PlantParams()
-    constants = fj.model_constants(params)
-    n_rev = max(5, math.ceil(5 * horizon_s))
-    motion = fj.sample_motion(
-        fj.PaperCircle(n_rev=n_rev, rest=0.0), params.geometry, params.dt, params.substeps
-    )
-    drive = fj.rigid_drive(motion, constants)
-    n_steps = int(round(horizon_s / params.dt))
-    drive = jax.tree.map(lambda x: x[:n_steps], drive)
-    plants = draw_many(jax.random.key(seed), constants, batch)
-    rng = np.random.default_rng(seed)
-    q_dot = jnp.asarray(rng.normal(scale=1e-3, size=(batch, *constants.omega.shape)))
-    state = PlantState(q=jnp.zeros_like(q_dot), q_dot=q_dot)
-    gains = emc_gains(constants, jnp.asarray(PAPER_RATIOS), weighting=SIMULATION_WEIGHTING)
-    robust = RobustBatch(constants=plants, drive=drive, initial_state=state, shared_drive=True)
-    return robust, gains
-
-
-def _grad_over_forward(horizon_s: float, batch: int, checkpoint_every, repeats: int) -> dict:
-    from flexjax.bench import best_time, compiled_memory_mb
-    from flexjax.tuning import EMCTuning, make_loss
-
-    robust, gains = _bench_problem(horizon_s, batch)
-    parametrisation = EMCTuning()
-    params = parametrisation.init(gains)
-    loss = make_loss(parametrisation, gains, checkpoint_every=checkpoint_every)
-    forward = jax.jit(loss)
-    both = jax.jit(jax.value_and_grad(loss))
-    compiled = both.lower(params, robust).compile()
-    forward(params, robust).block_until_ready()
-    jax.block_until_ready(compiled(params, robust))
-    t_forward = best_time(forward, params, robust, repeats=repeats)
-    t_both = best_time(compiled, params, robust, repeats=repeats)
-    mb = compiled_memory_mb(compiled)
-    return {"ratio": t_both / t_forward, "forward_s": t_forward, "both_s": t_both, "mem_mb": mb}
-
-
-def bench_keys(quick: bool = False) -> dict:
-    """The benchmark's tuning keys (float64 when x64 is enabled, else float32):
-
-    - `tune_grad_over_forward`: value-and-grad of the batched closed-loop loss
-      (`flexjax.tuning.batch_loss`, EMC parametrisation) over its forward time, 1 s
-      horizon, batch 256 (64 with `quick`);
-    - `tune_grad_over_forward_10s`, `tune_peak_mem_mb`: the same at a 10 s horizon (2 s
-      with `quick`), and the memory of that compiled value-and-grad, by the method
-      named in `tune_peak_mem_method` (XLA's memory analysis); without `quick` also
-      `tune_peak_rss_mb`, the peak RSS of a fresh subprocess running it once.
-
-    The batch: 256 plant draws (MODEL.md §5's spread) with random initial
-    modal velocities, on one shared paper-circle drive; `checkpoint_every` = 50, the
-    tuner's default. Best of 3 (1 with `quick`), both timings in this process.
-    """
-    batch = 64 if quick else 256
-    repeats = 1 if quick else 3
-    long_s = 2.0 if quick else 10.0
-    checkpoint = PROFILES["default"].checkpoint_every
-    short = _grad_over_forward(1.0, batch, checkpoint, repeats)
-    long = _grad_over_forward(long_s, batch, checkpoint, repeats)
-    rss = None if quick else _peak_rss_subprocess(long_s, batch, checkpoint)
-    return {
-        "tune_grad_over_forward": short["ratio"],
-        "tune_forward_s": short["forward_s"],
-        "tune_value_and_grad_s": short["both_s"],
-        "tune_grad_over_forward_10s": long["ratio"],
-        "tune_forward_10s_s": long["forward_s"],
-        "tune_value_and_grad_10s_s": long["both_s"],
-        "tune_peak_mem_mb": long["mem_mb"],
-        "tune_peak_mem_method": (
-            "XLA memory analysis of the compiled value-and-grad "
-            "(jax.jit(f).lower(...).compile().memory_analysis(): arguments + outputs + "
-            "temporaries − aliased)"
-        ),
-        "tune_peak_rss_mb": rss,
-        "tune_peak_rss_method": (
-            None
-            if rss is None
-            else "peak RSS of a fresh Python subprocess that builds the batch and runs one "
-            "value-and-grad (includes the interpreter and JAX runtime)"
-        ),
-        "tune_batch_size": batch,
-        "tune_long_horizon_s": long_s,
-        "tune_checkpoint_every": checkpoint,
-        "tune_dtype": str(jnp.result_type(float)),
-    }
-
-
-def _peak_rss_subprocess(horizon_s: float, batch: int, checkpoint_every) -> float:
-    """Peak resident memory (MB) of a fresh Python that runs one value-and-grad."""
-    x64 = bool(jax.config.jax_enable_x64)
-    code = (
-        f"import jax, resource; jax.config.update('jax_enable_x64', {x64})\n"
-        "from train.tune import _bench_problem\n"
-        "from flexjax.tuning import EMCTuning, make_loss\n"
-        f"robust, gains = _bench_problem({horizon_s!r}, {batch!r})\n"
-        "p = EMCTuning(); x = p.init(gains)\n"
-        f"f = jax.jit(jax.value_and_grad(make_loss(p, gains, checkpoint_every={checkpoint_every!r})))\n"
-        "jax.block_until_ready(f(x, robust))\n"
-        # VmHWM, not ru_maxrss: Linux carries ru_maxrss across exec, so a child of a large
-        # process (a long pytest run) would report its parent's peak.
-        "import os, re\n"
-        "status = open('/proc/self/status').read() if os.path.exists('/proc/self/status') else ''\n"
-        "hwm = re.search(r'VmHWM:\\s+(\\d+) kB', status)\n"
-        "print(int(hwm.group(1)) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)\n"
-    )
-    from flexjax.bench import fresh_python
-
-    return float(fresh_python(code, "memory subprocess"))
 
 
 if __name__ == "__main__":

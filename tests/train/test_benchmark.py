@@ -8,9 +8,10 @@ import json
 
 import pytest
 
-from train import benchmark
+from train.benchmark import __main__ as benchmark
+from train.benchmark import candidates, report
 from train import harness as H
-from train.rl import load_policy, train
+from train.learners.sb3 import load_policy, train
 
 EXPECTED = {
     "none",
@@ -42,7 +43,7 @@ def test_quick_benchmark_writes_every_output(run):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     rows = list(csv.DictReader((out / "table.csv").open()))
     assert {r["controller"] for r in rows} == EXPECTED
-    for key in benchmark.TABLE_KEYS:
+    for key in report.TABLE_KEYS:
         assert key in rows[0] and f"{key}.std" in rows[0]
     privileged = {r["controller"] for r in rows if r["privileged"] == "1"}
     assert privileged == {"paper_emc_ideal"}
@@ -87,7 +88,7 @@ def test_saved_agent_reproduces_the_benchmarks_numbers(run):
     evaluation = H.evaluate(suite, {"ppo": policy})
     assert evaluation.member_ids == results["member_ids"]
     summary = evaluation.summary("ppo")
-    for key in benchmark.TABLE_KEYS:
+    for key in report.TABLE_KEYS:
         expected = results["table"]["ppo"][key]
         if isinstance(expected, str):  # "inf" in JSON
             assert summary[key] == float(expected), key
@@ -111,7 +112,7 @@ def test_a_test_member_in_training_is_refused():
 
     import flexjax as fj
     from train import harness as H
-    from train.benchmark import check_test_members_unseen
+    from train.benchmark.candidates import check_test_members_unseen
 
     suite = H.make_suite(H.HarnessConfig(n_random_smooth=1, n_point_to_point=1, n_perturbed=0))
     counts = check_test_members_unseen(suite, None, {})
@@ -129,7 +130,7 @@ def test_a_tuned_artefact_that_saw_a_test_member_is_refused(tmp_path):
     and refuses one that holds a test member's content hash (here the paper circle's)."""
     from flexjax.trajectories import PaperCircle, trajectory_hash
     from train.harness import HarnessConfig, make_suite
-    from train.testset import SETS
+    from train.benchmark.testset import SETS
 
     suite = make_suite(HarnessConfig(n_random_smooth=0, n_point_to_point=0, n_perturbed=0))
 
@@ -139,8 +140,8 @@ def test_a_tuned_artefact_that_saw_a_test_member_is_refused(tmp_path):
         path.write_text(json.dumps({"previews": {"0": {"1.0": entry}}}))
         return path
 
-    assert benchmark.check_artefact_unseen(suite, artefact(["f" * 16])) == 2
+    assert candidates.check_artefact_unseen(suite, artefact(["f" * 16])) == 2
     with pytest.raises(ValueError, match="tuned on 1 test members"):
-        benchmark.check_artefact_unseen(suite, artefact([trajectory_hash(PaperCircle())]))
+        candidates.check_artefact_unseen(suite, artefact([trajectory_hash(PaperCircle())]))
     # The committed artefact passes against the frozen test set's circle.
-    assert benchmark.check_artefact_unseen(suite, SETS / "v1_tuned_ff_emc.json") > 0
+    assert candidates.check_artefact_unseen(suite, SETS / "v1_tuned_ff_emc.json") > 0

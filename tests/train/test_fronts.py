@@ -13,15 +13,9 @@ import numpy as np
 import pytest
 
 from flexjax.bound import bound_front, voltage_schedule
-from train import compare, families, floor, fronts
-from train.harness import (
-    Classical,
-    HarnessConfig,
-    Policy,
-    evaluate,
-    make_suite,
-    zero_policy,
-)
+from train.benchmark import compare, families, floor, fronts
+from train.harness import lambda_candidate
+from train.harness import Classical, HarnessConfig, Policy, evaluate, make_suite, zero_policy
 
 MULTIPLIERS = np.logspace(-3.0, 3.0, 13)
 
@@ -50,9 +44,9 @@ def _random_policy(seed: int, scale: float) -> Policy:
 def test_no_run_scores_below_the_floor(small):
     suite, base, bounds = small
     candidates = {
-        **{f"emc@{lam:g}": families.lambda_candidate(suite, "paper_emc", lam)
+        **{f"emc@{lam:g}": lambda_candidate(suite, "paper_emc", lam)
            for lam in (1e-2, 1e-4, 1e-6)},
-        "imsc@1e-4": families.lambda_candidate(suite, "imsc", 1e-4),
+        "imsc@1e-4": lambda_candidate(suite, "imsc", 1e-4),
         "random_small": _random_policy(0, 0.01),
         "random_large": _random_policy(1, 1.0),
     }  # fmt: skip
@@ -117,7 +111,7 @@ def test_the_same_seeds_give_the_same_tables(small):
         reference = evaluate(again, {}, keep_records=True)
         result = fronts.sweep(
             "paper_emc", "lambda", (1e-2, 1e-4),
-            lambda lam: evaluate(again, {"c": families.lambda_candidate(again, "paper_emc", lam)},
+            lambda lam: evaluate(again, {"c": lambda_candidate(again, "paper_emc", lam)},
                                  reference=reference).runs["c"],
             bounds,
         )  # fmt: skip
@@ -215,7 +209,7 @@ def test_feedforward_runs_per_member_as_an_independent_rollout(small):
     motion = fj.sample_motion(s.trajectories[1], p.geometry, p.dt, p.substeps)
     ff = feedforward_params(suite.nominal, motion, 3)
     ff = ff.replace(synthesizer=0.5 * ff.synthesizer)
-    emc = families.lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
+    emc = lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
     drive = jax.tree.map(lambda x: x[1], suite.drives["point_to_point"])
     noise = SensorNoise(sigma=np.asarray(suite.config.sensor_noise), key=H.noise_keys(s)[1])
     direct = fj.rollout(

@@ -35,9 +35,12 @@ from tests.flexjax._reference import (
     mode_shape,
     pinned_free_roots,
 )
-from train import benchmark, rl, tune
+from train.benchmark import __main__ as benchmark
+from train.learners import emc as tune
+from train.learners import sb3 as rl
 from train import harness as H
-from train.benchmark import TUNING_SEED, classical_candidates
+from train.learners.emc import TUNING_SEED
+from train.benchmark.candidates import classical_candidates
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = dict(n_random_smooth=1, n_point_to_point=1, n_perturbed=1)
@@ -552,7 +555,7 @@ def test_sharded_classical_path_equals_unsharded():
         import jax, numpy as np
         jax.config.update("jax_enable_x64", True)
         from train import harness as H
-        from train.benchmark import classical_candidates
+        from train.benchmark.candidates import classical_candidates
         assert len(jax.devices()) == 2
         config = H.HarnessConfig(
             n_random_smooth=0, n_point_to_point=3, n_perturbed=3, sensor_noise=0.0

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from train import learned
+from train.benchmark import learned
 
 
 def test_two_level_interval_matches_a_direct_resampling():

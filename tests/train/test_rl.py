@@ -20,7 +20,8 @@ from stable_baselines3 import PPO  # noqa: E402
 
 from envs.functional import EnvConfig  # noqa: E402
 from flexjax.trajectories import trajectory_hash  # noqa: E402
-from train import rl  # noqa: E402
+from train import rl as rl_command
+from train.learners import sb3 as rl
 
 RUN_FILES = (
     "model.zip",
@@ -219,7 +220,7 @@ def test_resume_of_another_algo_is_refused(ppo_run, tmp_path):
 
 def test_cli_refuses_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        rl.main(["--algo", "dqn"])
+        rl_command.main(["--algo", "dqn"])
     assert exit_info.value.code == 2 and "'dqn'" in capsys.readouterr().err
-    assert rl.main(["--quick", "--timesteps", "-3", "--out", str(tmp_path / "x")]) == 2
+    assert rl_command.main(["--quick", "--timesteps", "-3", "--out", str(tmp_path / "x")]) == 2
     assert "-3" in capsys.readouterr().err

@@ -15,10 +15,11 @@ import flexjax as fj
 from flexjax.control import delayed, delayed_init, modal_feedback, no_control
 from flexjax.loop import SensorNoise
 from flexjax.presets import SIMULATION_WEIGHTING
-from train import families
+from train.benchmark import families
+from train.harness import lambda_candidate
 from train import harness as H
-from train import robustness as R
-from train.fronts import FrontPoint
+from train.benchmark import robustness as R
+from train.benchmark.fronts import FrontPoint
 
 # The paper circle and one point-to-point move: the shortest suite with a feedback-heavy
 # member (the circle) and one whose motion is short.
@@ -33,7 +34,7 @@ def suite():
 
 @pytest.fixture(scope="module")
 def emc(suite):
-    return families.lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
+    return lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
 
 
 @pytest.fixture(scope="module")

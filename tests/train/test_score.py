@@ -12,10 +12,11 @@ import pytest
 from flexjax.control import no_control
 from flexjax.metrics import bound_fraction, pooled_v_rms, summarize
 from flexjax.presets import SIMULATION_WEIGHTING
-from train import floor, testset
-from train.families import lambda_candidate
+from train.benchmark import floor, testset
+from train.harness import lambda_candidate
 from train.harness import Classical, HarnessConfig, evaluate, make_suite
-from train.score import QUICK, main, score
+from train.benchmark.score import QUICK, score
+from train.score import main
 
 SETS = ("paper_circle", "random_smooth", "point_to_point", "perturbed")
 

@@ -6,7 +6,7 @@ import dataclasses
 import pytest
 
 from flexjax.randomize import PlantSpread
-from train import testset
+from train.benchmark import testset
 from train.harness import HarnessConfig, make_suite
 
 QUICK = testset.QUICK

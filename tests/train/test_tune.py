@@ -21,14 +21,16 @@ from flexjax import simulate  # noqa: E402
 from flexjax.gains_file import load_gains  # noqa: E402
 from flexjax.metrics import METRIC_KEYS  # noqa: E402
 from flexjax.trace import load_trace  # noqa: E402
-from train import tune  # noqa: E402
+from train import tune as tune_command
+from train.learners import emc as tune
+from train.learners import speed
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
     gains, table = out / "gains.json", out / "held_out.json"
-    assert tune.main(["--quick", "--out", str(gains), "--json", str(table), "--no-progress"]) == 0
+    assert tune_command.main(["--quick", "--out", str(gains), "--json", str(table), "--no-progress"]) == 0
     return out, gains, json.loads(table.read_text())
 
 
@@ -110,7 +112,7 @@ def test_simulate_refuses_gains_of_another_plant(run, tmp_path, capsys):
 
 
 def test_bench_keys(monkeypatch):
-    small = tune._grad_over_forward(0.01, 4, 50, repeats=1)
+    small = speed._grad_over_forward(0.01, 4, 50, repeats=1)
     assert small["ratio"] > 0 and small["mem_mb"] > 0 and small["forward_s"] > 0
     calls = []
 
@@ -120,7 +122,7 @@ def test_bench_keys(monkeypatch):
 
     monkeypatch.setattr(tune, "_grad_over_forward", fake)
     monkeypatch.setattr(tune, "_peak_rss_subprocess", lambda *a: 500.0)
-    keys = tune.bench_keys()
+    keys = speed.bench_keys()
     assert calls == [(1.0, 256, 50, 3), (10.0, 256, 50, 3)]
     for key in ("tune_grad_over_forward", "tune_grad_over_forward_10s", "tune_peak_mem_mb"):
         assert keys[key] == pytest.approx({"tune_peak_mem_mb": 100.0}.get(key, 2.0))
@@ -129,7 +131,7 @@ def test_bench_keys(monkeypatch):
 
 
 def test_peak_rss_subprocess():
-    assert 50 < tune._peak_rss_subprocess(0.01, 2, 50) < 4000
+    assert 50 < speed._peak_rss_subprocess(0.01, 2, 50) < 4000
 
 
 def test_devices_flag_works_after_jax_is_imported():
@@ -157,15 +159,15 @@ def test_devices_flag_too_late_is_an_error(monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # restored afterwards
     wanted = len(jax.devices()) + 1
     out = str(tmp_path / "gains.json")
-    assert tune.main(["--quick", "--devices", str(wanted), "--out", out, "--no-progress"]) == 2
+    assert tune_command.main(["--quick", "--devices", str(wanted), "--out", out, "--no-progress"]) == 2
     assert f"--devices {wanted}: JAX runs with" in capsys.readouterr().err
-    assert tune.main(["--quick", "--devices", "-1", "--out", out]) == 2
+    assert tune_command.main(["--quick", "--devices", "-1", "--out", out]) == 2
 
 
 def test_sharded_sets_must_divide():
     quick = tune.PROFILES["quick"]  # 4 training members, 2 validation
-    tune._check_divisible(quick, 2)
+    tune_command._check_divisible(quick, 2)
     with pytest.raises(ValueError, match="training batch of 4 members is not a multiple of the 3"):
-        tune._check_divisible(quick, 3)
+        tune_command._check_divisible(quick, 3)
     with pytest.raises(ValueError, match="validation batch of 2 members .* of the 4 devices"):
-        tune._check_divisible(quick, 4)
+        tune_command._check_divisible(quick, 4)

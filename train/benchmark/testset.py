@@ -19,11 +19,12 @@ from pathlib import Path
 from typing import Any
 
 from flexjax.trajectories import describe_trajectory, trajectory_hash
-from train.files import plain, write_json
+
+from ..files import ARTEFACTS, plain, write_json
 
 __all__ = ["CURRENT", "MEMBER_FIELDS", "QUICK", "SETS", "check", "freeze", "load"]
 
-SETS = Path(__file__).resolve().parent / "benchmark_sets"
+SETS = ARTEFACTS
 CURRENT = "v1"
 # The quick profile's set sizes (benchmark, score, floor): a prefix of every frozen set.
 QUICK = {"n_random_smooth": 2, "n_point_to_point": 2, "n_perturbed": 2}

@@ -29,8 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexjax.control import delayed, delayed_init
-from train.fronts import FrontPoint, points_of
-from train.harness import Classical, HarnessConfig, Policy, Suite, evaluate, make_suite
+
+from ..harness import Classical, HarnessConfig, Policy, Suite, evaluate, make_suite
+from .fronts import FrontPoint, points_of
 
 __all__ = ["SIGMAS", "DelayedAct", "Robustness", "plot", "report_section", "run", "to_rows",
            "with_delays"]  # fmt: skip

@@ -30,6 +30,8 @@ import numpy as np
 
 from flexjax.metrics import bootstrap_interval, bound_fraction, pooled_v_rms
 
+from .floor import bound_fractions
+
 __all__ = [
     "CSV_COLUMNS",
     "REPORT_BUDGETS",
@@ -90,7 +92,6 @@ def points_of(
     """The `FrontPoint` of each set from the harness's runs (set → member metrics).
     `bounds` (set → `train.floor` result: (SetFloor, fronts, loss_vib_none)) adds the
     bound fractions."""
-    from train.floor import bound_fractions
 
     out = []
     for set_name, members in runs.items():

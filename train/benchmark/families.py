@@ -28,10 +28,29 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train.files import write_json
+import flexjax as fj
+from flexjax.control import feedforward_params, modal_feedback, with_feedback
+from flexjax.control.horizon import (
+    Replay,
+    horizon_gains,
+    horizon_lqg,
+    horizon_lqg_params,
+    horizon_problem,
+    optimal_voltages,
+    replay,
+)
+from flexjax.control.lqg import LQGState, lqg, lqg_model, lqg_params, plan_forcing
+from flexjax.presets import SIMULATION_WEIGHTING
+
+from ..files import write_json
+from ..harness import Classical
+from ..harness.designs import lambda_candidate
+from ..learners.emc import tune_emc
+from .testset import SETS
 
 __all__ = [
     "DECLARED_PREVIEW",
@@ -46,8 +65,6 @@ __all__ = [
     "horizon_families",
     "nominal_problems",
     "TUNING_EFFORTS",
-    "lambda_candidate",
-    "lambda_family",
     "load_tuned",
     "lqg_allocated_family",
     "lqg_family",
@@ -77,48 +94,8 @@ LQG_FORCE_NOISE = 1e-4
 LQG_MULTIPLIERS = tuple(float(x) for x in np.logspace(2.0, -3.0, 21))
 
 
-def lambda_family(
-    suite: Any, family: str, velocity: str = "estimated", privileged: bool = False
-) -> Callable[[float], Any]:
-    """λ → the `train.harness.Classical` of `family` ("paper_emc" or "imsc") with the
-    suite's modes, `velocity` ("estimated", or the privileged "ideal") and filter cutoff.
-    paper EMC's ratios (eq. 22, from the uncontrolled paper circle at the suite's
-    conditions; `flexjax.presets.paper_simulation_emc`) do not depend on λ: they are
-    computed once, here."""
-    import flexjax as fj
-    from flexjax.control import modal_feedback
-    from flexjax.control.emc import emc_gains, emc_ratios, imsc_gains
-    from flexjax.presets import uncontrolled_energies
-    from train.harness import Classical
-
-    c = suite.nominal
-    r_ctrl = suite.config.controlled_modes(c)
-    cutoff = suite.config.velocity_cutoff_hz()
-    if family == "imsc":
-
-        def gains(weighting: float) -> Any:
-            return imsc_gains(c, r_ctrl, weighting, velocity, cutoff)
-    elif family == "paper_emc":
-        p = suite.params
-        motion = fj.sample_motion(fj.PaperCircle(), p.geometry, p.dt, p.substeps)
-        ratios = emc_ratios(uncontrolled_energies(c, fj.rigid_drive(motion, c), r_ctrl),
-                            c.omega[:, :r_ctrl])  # fmt: skip
-
-        def gains(weighting: float) -> Any:
-            return emc_gains(c, ratios, weighting=weighting, velocity=velocity, cutoff_hz=cutoff)
-    else:
-        raise ValueError(f"no λ family {family!r}; choose 'paper_emc' or 'imsc'")
-
-    def candidate(weighting: float) -> Any:
-        g = gains(weighting)
-        return Classical(modal_feedback, g, g.init_state(), privileged=privileged)
-
-    return candidate
 
 
-def lambda_candidate(suite: Any, family: str, weighting: float) -> Any:
-    """`lambda_family(suite, family)` at λ = `weighting` ("estimated" velocity)."""
-    return lambda_family(suite, family)(weighting)
 
 
 def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
@@ -128,11 +105,7 @@ def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
     the paper's λ; returns κ → the `train.harness.Classical`. κ = 1 cancels the modelled
     forcing; smaller κ spend less voltage, which traces the family's front. The members'
     plans are built once per set."""
-    import jax
 
-    import flexjax as fj
-    from flexjax.control import feedforward_params, modal_feedback, with_feedback
-    from flexjax.presets import SIMULATION_WEIGHTING
 
     feedback = lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
     plans: dict[str, Any] = {}
@@ -164,8 +137,6 @@ def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
 def lqg_set_forcing(suite: Any, s: Any, modes: int | None = None) -> tuple[Any, Any]:
     """(w (B, N_c + 1, 3, 2r), w̃ (B, N_c + 1, 3, 2r)): `flexjax.control.lqg.plan_forcing`
     of each member of set `s`, from its planned motion on the suite's nominal plant."""
-    import flexjax as fj
-    from flexjax.control.lqg import plan_forcing
 
     c, p = suite.nominal, suite.params
     per = [plan_forcing(c, fj.sample_motion(t, p.geometry, p.dt, p.substeps), modes)
@@ -184,10 +155,7 @@ def lqg_family(
     motion (samples n … n+P).
     Returns e → the `train.harness.Classical`. The model (one compilation of the
     kernel's period map) and the members' forcing are built once."""
-    import jax
 
-    from flexjax.control.lqg import LQGState, lqg, lqg_model, lqg_params
-    from train.harness import Classical
 
     c = suite.nominal
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)  # the filter needs σ > 0
@@ -223,8 +191,6 @@ def lqg_family(
 def nominal_problems(suite: Any) -> Callable[[Any], list[Any]]:
     """s → each member's `flexjax.control.horizon.HorizonProblem` on the nominal plant
     along its planned motion (the kernel's period maps; built once per set)."""
-    import flexjax as fj
-    from flexjax.control.horizon import horizon_problem
 
     c, p = suite.nominal, suite.params
     problems: dict[str, list[Any]] = {}
@@ -251,10 +217,7 @@ def lqg_allocated_family(
     the causal LQG's with preview P): it shows how much of a set's shortfall is the
     allocation of voltage between members rather than the controller.
     `problems`: a shared `nominal_problems(suite)` (None: built here)."""
-    import jax
 
-    from flexjax.control.lqg import lqg, lqg_model, lqg_params
-    from train.harness import Classical
 
     c = suite.nominal
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)
@@ -299,17 +262,7 @@ def horizon_families(
     Returns name → (μ → `train.harness.Classical`, privileged). Each member's problem
     (the kernel's period maps along its nominal drive) is built once per set
     (`problems`: a shared `nominal_problems(suite)`; None: built here)."""
-    import jax
 
-    from flexjax.control.horizon import (
-        horizon_gains,
-        horizon_lqg,
-        horizon_lqg_params,
-        replay,
-    )
-    from flexjax.control.lqg import lqg_model
-    from flexjax.presets import SIMULATION_WEIGHTING
-    from train.harness import Classical
 
     c = suite.nominal
     weights = suite.config.weights
@@ -322,7 +275,6 @@ def horizon_families(
         return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
     def replay_candidate(multiplier: float) -> Any:
-        from flexjax.control.horizon import Replay, optimal_voltages
 
         def member_inputs(_suite: Any, s: Any) -> tuple[Any, Any]:
             volts = [optimal_voltages(q, q.effort(multiplier)) for q in members(s)]
@@ -351,9 +303,13 @@ def horizon_families(
     return {"replay_emc": replay_candidate, "lqg_full": lqg_candidate}
 
 
+def tuned_ff_path(version: str) -> Path:
+    """The committed tuned FIR feedforward + EMC artefact of a frozen test-set version."""
+    return SETS / f"{version}_tuned_ff_emc.json"
+
+
 def tuned_path(version: str) -> Path:
     """The committed tuned-gains artefact of a frozen test-set version."""
-    from train.testset import SETS
 
     return SETS / f"{version}_tuned_emc.json"
 
@@ -384,7 +340,6 @@ def tuned_candidates(
     """Tuned EMC at each effort weight: effort → `train.harness.Classical`, and the
     tuning summaries. Gains are read from `artefact` unless `retune` or missing there;
     tuned ones are written (with those read) to `write` (None: `artefact`)."""
-    from train.benchmark import tune_emc
 
     stored = {} if retune or artefact is None else load_tuned(artefact)
     entries, out = {}, {}

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from train import families, floor, fronts, learned
+from ..harness import evaluate
+from . import families, floor, fronts, learned
 
 __all__ = ["Comparison", "check_above_floor", "run", "report_section", "write_outputs"]
 
@@ -87,7 +88,6 @@ def run(
     efforts and one point per learned family of `extra` (name → its seeds' harness
     candidates, e.g. the RL agents: the point averages the seeds, `train.learned`), all
     scored against `evaluation`'s uncontrolled runs."""
-    from train.harness import evaluate
 
     none = evaluation.runs["none"]
     losses = {name: np.asarray([m["loss_vib"] for m in runs]) for name, runs in none.items()}

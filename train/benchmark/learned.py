@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from flexjax.metrics import BOOTSTRAP_RESAMPLES, CONFIDENCE
+from flexjax.metrics import BOOTSTRAP_RESAMPLES, CONFIDENCE, pooled_v_rms
 
 __all__ = [
     "compute_rows",
@@ -98,7 +98,6 @@ def two_level_difference(
     envelope: each seed's members' scores minus `reference_scores(budget)` (the members'
     scores of the reference envelope at that seed's pooled budget, None outside its range),
     with the two-level interval; None if a seed diverged or lies outside the range."""
-    from flexjax.metrics import pooled_v_rms
 
     rows = []
     for members in runs_by_seed:

@@ -1,0 +1,305 @@
+"""The RL-vs-EMC benchmark: can a learned vibration controller beat efficient modal control?
+
+    python -m train.benchmark [--out results/benchmark] [--quick] [--agents agents]
+
+One command, no flags needed. It
+
+1. builds the test suite (`train.harness`: the paper circle, held-out random smooth and
+   point-to-point moves, and a perturbed-plant set; 1 ms control period, "estimated"
+   modal velocity from the sensors, the same sensor noise for all, float64);
+2. designs the classical controllers at those conditions: IMSC and paper EMC (MODEL.md
+   §6, λ = 3.39e−3, ratios from the uncontrolled paper circle), and paper EMC with ideal
+   velocity (privileged, marked);
+3. tunes EMC by gradient descent through whole trajectories (`flexjax.tuning`, the
+   `train.tune` profile sizes: "default", or "quick" with `--quick`) at the same
+   conditions, on the sampler's training and validation splits (never a test member);
+4. loads the RL agents produced by `python -m train.rl` (`agents/<algo>/model.zip` with
+   its `config.json` and `metrics.json` beside it, for every algo present), or, when
+   none is present, trains PPO for a short run (`--train-timesteps`);
+5. evaluates everything with the harness (RL agents through the environment), adds the
+   clipped rows — each RL agent and tuned EMC with their voltage clipped to
+   paper EMC's peak voltage on each member (`*_clipped`) — and writes into `--out`: `table.md` and
+   `table.csv` (one row per controller, `controller` column, mean and `.std` of every
+   metric over the nominal sets), `table_perturbed.csv`, `results.json`, `report.md`
+   (which controller wins which metric, plainly) and the plots `metrics.png`,
+   `time_response.png` and `spectra.png`.
+
+The metrics are MODEL.md §7's (`flexjax.metrics`) plus `loss`, the tuning objective that
+is also minus the RL return (`flexjax.objective`). Lower is better except for the
+reductions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from ..files import write_text
+from ..harness import HarnessConfig, evaluate, make_suite
+from ..learners import fir_emc as tune_ff
+from ..learners.sb3 import train
+from . import compare, families, floor, fronts, learned, robustness, testset
+from .candidates import (
+    _agent_dirs,
+    check_artefact_unseen,
+    check_test_members_unseen,
+    classical_candidates,
+    rl_candidates,
+)
+from .plots import _plots, _save_figure
+from .report import _fmt, csv_text, markdown_table, report_text, summaries
+
+DEFAULT_OUT = "results/benchmark"
+DEFAULT_AGENTS = "agents"
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, (np.floating, np.integer)):
+        return _json_ready(value.item())
+    return value
+
+
+# --------------------------------------------------------------------------- main
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m train.benchmark", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--out", default=DEFAULT_OUT, help="output folder (default %(default)s)")
+    p.add_argument("--quick", action="store_true", help="CI profile: small sets, quick tuning")
+    p.add_argument(
+        "--agents", default=DEFAULT_AGENTS, help="folder of train.rl runs, <algo>/model.zip"
+    )
+    p.add_argument("--train-timesteps", type=int, default=None, help="short run when no agent")
+    p.add_argument("--noise", type=float, default=0.005, help="sensor noise σ (V) for all (0: off)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the test split's members")
+    p.add_argument("--devices", type=int, default=None, help="shard classical rollouts")
+    p.add_argument("--no-tune", action="store_true", help="skip tuned EMC")
+    p.add_argument(
+        "--retune", action="store_true", help="tune EMC again instead of reading the artefact"
+    )
+    p.add_argument("--no-fronts", action="store_true", help="skip the bound and the fronts")
+    p.add_argument(
+        "--robustness", action="store_true",
+        help="score against σ (0, 5, 20, 50 mV) and a one-sample delay (robustness.png)",
+    )  # fmt: skip
+    p.add_argument("--no-rl", action="store_true", help="skip the RL agents")
+    p.add_argument("--no-plots", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.devices:
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={args.devices}"
+    # A script may set JAX's configuration; the library never does.
+    jax.config.update("jax_enable_x64", True)
+
+    start = time.perf_counter()
+    log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        sizes = testset.QUICK if args.quick else {}
+        config = HarnessConfig(sensor_noise=args.noise, seed=args.seed, **sizes)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log("building the test suite ...")
+    suite = make_suite(config)
+    frozen = args.seed == 0
+    if frozen:  # the default members are the frozen test set: refuse any drift
+        checked = testset.check(suite)
+        log(f"members match the frozen test set {testset.CURRENT}: {checked}")
+    candidates = classical_candidates(suite)
+    tuning, tuned_family = None, {}
+    if not args.no_tune:
+        # The committed artefact holds the default profile's tuned gains; a quick run tunes
+        # with the quick profile. Whatever is tuned is written to --out, never over the
+        # committed file (copy it there to commit a retuning).
+        read = None if args.quick or args.retune else families.tuned_path(testset.CURRENT)
+        tuned_family, tuning = families.tuned_candidates(
+            suite, candidates["paper_emc"], profile="quick" if args.quick else "default",
+            artefact=read, retune=args.retune, write=out / "tuned_emc.json", log=log,
+        )  # fmt: skip
+        candidates["tuned_emc"] = tuned_family[suite.config.weights.effort]
+    tuned_ff: dict[str, dict[float, Any]] = {}
+    if not args.no_tune and not args.no_fronts:
+        # FIR feedforward + EMC, tuned jointly (train.tune_ff): read from the committed
+        # artefact (the default profile) in every run; --retune tunes again into --out.
+
+        efforts = tune_ff.FF_EFFORTS[:: 2 if args.quick else 1]  # quick: a decade apart
+        for preview in tune_ff.PREVIEWS:
+            tuned_ff[f"tuned_ff_emc_p{preview}"] = tune_ff.tuned_ff_emc_candidates(
+                suite, preview, efforts, artefact=None if args.retune else families.tuned_ff_path(testset.CURRENT),
+                retune=args.retune, write=out / "tuned_ff_emc.json", log=log,
+            )  # fmt: skip
+        check_artefact_unseen(
+            suite, families.tuned_ff_path(testset.CURRENT) if not args.retune else out / "tuned_ff_emc.json"
+        )
+
+    agents = {} if args.no_rl else _agent_dirs(Path(args.agents))
+    trained_here = False
+    if not agents and not args.no_rl:
+
+        log(f"no agent in {args.agents}/: a short PPO training run ...")
+        path = train(
+            "ppo", out / "agents" / "ppo", quick=args.quick, timesteps=args.train_timesteps
+        )
+        agents, trained_here = {"ppo": [Path(path)]}, True
+    seeds, rl_meta = rl_candidates(agents, log) if agents else ({}, {})
+    policies = {algo: per_seed[0] for algo, per_seed in seeds.items()}  # the table: seed 0
+    candidates.update(policies)
+    profile = None if args.no_tune else ("quick" if args.quick else "default")
+    unseen = check_test_members_unseen(suite, profile, rl_meta)
+    log(f"test members unseen in training: {unseen['test']} test trajectories against "
+        f"{unseen['training']} training and validation ones (content hashes)")  # fmt: skip
+
+    mesh = None
+    if args.devices:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
+    log("evaluating ...")
+    evaluation = evaluate(suite, candidates, mesh=mesh, keep_records=True, log=log)
+
+    # Equal-voltage comparisons: RL agents and tuned EMC held, member by member, to the
+    # peak voltage paper EMC used on that member.
+    vmatch = {
+        name: np.asarray(
+            [m["v_peak"] or suite.config.saturation for m in evaluation.runs["paper_emc"][name]]
+        )
+        for name in evaluation.runs["paper_emc"]
+    }
+    matched = {}
+    for algo, policy in policies.items():
+        matched[f"{algo}_clipped"] = dataclasses.replace(policy, voltage_limit=vmatch)
+    if "tuned_emc" in candidates:
+        matched["tuned_emc_clipped"] = dataclasses.replace(
+            candidates["tuned_emc"], voltage_limit=vmatch
+        )
+    extra = evaluate(suite, matched, mesh=mesh, keep_records=True, log=log, reference=evaluation)
+    evaluation.runs.update(extra.runs)
+    evaluation.records.update(extra.records)
+
+    comparison = None
+    if not args.no_fronts:
+        cache = floor.cache_path(testset.CURRENT) if frozen else out / "bound.json"
+        # The quick profile thins the knob grids: LQG's effort and the allocated LQG's μ a
+        # decade apart, the privileged families' μ two decades apart.
+        step = 4 if args.quick else 1
+        comparison = compare.run(
+            suite, evaluation, seeds, cache, tuned_family, tuning or {}, log=log,
+            tuned_ff=tuned_ff, lqg_efforts=families.LQG_EFFORTS[::step],
+            privileged_multipliers=families.PRIVILEGED_MULTIPLIERS[::step],
+            lqg_multipliers=families.LQG_MULTIPLIERS[::step],
+        )  # fmt: skip
+
+    studied = None
+    if args.robustness:
+        # The front-runners at one budget: each family at its default knob (paper EMC's λ,
+        # about 0.27 V on the paper circle; tuned EMC at the default effort; the agents).
+        chosen = {n: c for n, c in candidates.items() if n != "none" and not c.privileged}
+        log(f"robustness: {', '.join(chosen)} against σ and a one-sample delay ...")
+        studied = robustness.run(config, chosen, log=log, suite=suite)
+
+    names = list(candidates) + list(matched)
+    privileged = {n for n, c in {**candidates, **matched}.items() if c.privileged}
+    nominal_sets = tuple(s.name for s in suite.sets if not s.perturbed)
+    table = summaries(evaluation, names, nominal_sets)
+    perturbed = summaries(evaluation, names, ("perturbed",))
+    per_set = {s.name: summaries(evaluation, names, (s.name,)) for s in suite.sets}
+
+    header = (
+        f"# RL vs EMC benchmark{' (quick profile)' if args.quick else ''}\n\n"
+        f"Nominal sets: {', '.join(f'{s.name} ({s.size})' for s in suite.sets if not s.perturbed)}; "
+        f"perturbed: {suite.set('perturbed').size if any(s.perturbed for s in suite.sets) else 0} "
+        f"members. Control period {suite.params.control_period * 1e3:g} ms, estimated velocity "
+        f"(low-pass {config.velocity_cutoff_hz():g} Hz), {suite.config.controlled_modes(suite.nominal)} "
+        f"controlled modes, sensor noise σ = {config.sensor_noise:g} V, float64, test seed "
+        f"{config.seed}. Clipped rows (`*_clipped`, a clip, not an equal budget): voltage clipped, member by member, to "
+        f"paper EMC's peak voltage on that member. Command: "
+        f"`{' '.join(['python -m train.benchmark', *(argv if argv is not None else sys.argv[1:])])}`."
+    )
+    write_text(out / "table.md", header + "\n\n" + markdown_table(table, privileged) + "\n")
+    write_text(out / "table.csv", csv_text(table, privileged))
+    write_text(out / "table_perturbed.csv", csv_text(perturbed, privileged))
+    rl_names = list(policies)
+    report = report_text(table, perturbed, privileged, rl_names, header)
+    report += "\n## Loss per set\n\n| controller | " + " | ".join(per_set) + " |\n"
+    report += "|---|" + "---|" * len(per_set) + "\n"
+    for name in names:
+        report += (
+            f"| {name} | " + " | ".join(_fmt(per_set[s][name]["loss"]) for s in per_set) + " |\n"
+        )
+    set_names = [s.name for s in suite.sets]
+    if rl_meta and not args.no_plots:
+        learned.learning_curves(rl_meta, out / "learning_curves.png", _save_figure)
+        report += "\n![learning curves](learning_curves.png)\n"
+    report += "\n## Compute budget\n\n| method | wall-clock (s) | env steps | gradient steps |\n"
+    report += "|---|---|---|---|\n"
+    for row in learned.compute_rows(rl_meta, tuning or {}):
+        report += (f"| {row['method']} | {_fmt(row['wall_s'])} | {_fmt(row['env_steps'])} | "
+                   f"{_fmt(row['gradient_steps'])} |\n")  # fmt: skip
+    if comparison is not None:
+        report += "\n" + compare.report_section(comparison, set_names)
+        saver = None if args.no_plots else _save_figure
+        written = compare.write_outputs(out, comparison, set_names, write_text, saver)
+        if not args.no_plots:
+            report += f"\n![fronts]({written[-1].name})\n"
+    if studied is not None:
+        report += "\n" + robustness.report_section(studied)
+        if not args.no_plots:
+            robustness.plot(studied, out / "robustness.png", _save_figure)
+            report += "\n![robustness](robustness.png)\n"
+    plots = []
+    if not args.no_plots:
+        best_rl = min(rl_names, key=lambda n: table[n]["loss"] or math.inf) if rl_names else None
+        shown = ["none", "paper_emc", *(["tuned_emc"] if "tuned_emc" in table else [])]
+        shown += [best_rl] if best_rl else []
+        plots = _plots(out, suite, evaluation, table, shown)
+        report += "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in plots) + "\n"
+    write_text(out / "report.md", report)
+    results = {
+        "command": "python -m train.benchmark "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
+        "harness": dataclasses.asdict(config) | {"weights": dataclasses.asdict(config.weights)},
+        "member_ids": evaluation.member_ids,
+        "table": table,
+        "perturbed": perturbed,
+        "per_set": per_set,
+        "vmatch_v": {name: v.tolist() for name, v in vmatch.items()},
+        "tuning": tuning,
+        "fronts": None if comparison is None else fronts.csv_rows(comparison.sweeps),
+        "qs_share": None if comparison is None else comparison.qs_share,
+        "robustness": None if studied is None else robustness.to_rows(studied),
+        "runs_checked_against_the_floor": None if comparison is None else comparison.checked_runs,
+        "distinct_trajectories": unseen,
+        "agents": rl_meta,
+        "agents_trained_here": trained_here,
+        "seconds": time.perf_counter() - start,
+    }
+    write_text(out / "results.json", json.dumps(_json_ready(results), indent=1) + "\n")
+    print(header + "\n\n" + markdown_table(table, privileged))
+    print(f"\nreport → {out / 'report.md'}; runtime {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

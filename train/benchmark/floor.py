@@ -1,0 +1,179 @@
+"""The bound's floor of every benchmark set (MODEL.md §7 "The bound"), cached per member.
+
+For one set of a `train.harness.Suite`, each member's non-causal optimum is swept at the
+set multipliers μ_k (`MULTIPLIERS`, 1/V² on the pooled mean square): member i at effort
+e_ik = μ_k loss_vib_none,i / n_i (`flexjax.bound.set_efforts`), so that the members'
+fronts combine into the set floor of the mean score against the pooled budget
+(`flexjax.bound.set_floor`). The members' own fronts give each run's `bound_fraction`
+at its own budget; the set floor gives the set's.
+
+The bound depends only on the members and the plant, so it is cached on disk: one JSON
+file per frozen test-set version (`train/benchmark_sets/<version>_bound.json`, committed
+for the default suite), holding each member's front without its voltages, in one section
+per conditions key. A member is
+found by its content (the digest of its trajectory and plant in
+`train.harness.MemberSet.member_ids`, not its set or index: the paper circle's nominal
+front serves the paper-circle set and nothing else, a perturbed member has its own
+plant), under a conditions key (the multipliers, the vibration weights, V_sat, the
+timing, `flexjax.bound.VERSION`); a member not in the file is solved by `flexjax.bound`
+and written back (atomically). Keying on the member id rather than on the raw arrays
+keeps the cache valid across batch sizes, whose round-off differs in the last bits.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from flexjax.bound import VERSION, Front, SetFloor, bound_front, set_efforts, set_floor
+from flexjax.metrics import bound_fraction
+
+from ..files import write_json
+from .testset import SETS
+
+# μ_k of the set sweep, 1/V² on the pooled mean square: the slope of the floor runs from
+# about 1e3 per V² near zero budget to 1e−4 per V² where the box binds (several volts).
+MULTIPLIERS = np.logspace(-4.0, 3.0, 29)
+_FORMAT = "flexjax-bound-cache/1"
+_FIELDS = ("efforts", "loss_vib", "sum_sq", "v_rms", "v_peak", "objective", "lower", "kkt",
+           "n_active")  # fmt: skip
+
+
+def cache_path(version: str) -> Path:
+    """The committed cache file of a frozen test-set version."""
+
+    return SETS / f"{version}_bound.json"
+
+
+def conditions_key(suite: Any, multipliers: np.ndarray = MULTIPLIERS) -> str:
+    """A digest of what a front depends on besides the member: the multipliers, the
+    vibration weights, V_sat, the timing, the plant's modes and `flexjax.bound.VERSION`."""
+    p = suite.params
+    text = repr((
+        VERSION, np.asarray(multipliers, np.float64).tolist(),
+        repr(suite.config.weights.vibration_only()), float(p.v_saturation),
+        float(p.dt), int(p.substeps), int(suite.config.r_sim),
+        str(np.asarray(suite.nominal.omega).dtype),
+    ))  # fmt: skip
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _content(member_id: str) -> str:
+    """The member id without its set and index: family, duration and content digest."""
+    return "/".join(member_id.split("/")[2:])
+
+
+def _read(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}  # unreadable: rebuilt
+
+
+def _to_json(front: Front) -> dict[str, Any]:
+    out = {name: np.asarray(getattr(front, name)).tolist() for name in _FIELDS}
+    out.update(loss_vib_none=front.loss_vib_none, n_values=front.n_values,
+               v_saturation=front.v_saturation)  # fmt: skip
+    return out
+
+
+def _from_json(entry: dict[str, Any], m: int) -> Front:
+    arrays = {name: np.asarray(entry[name]) for name in _FIELDS}
+    k = arrays["efforts"].shape[0]
+    arrays["voltages"] = np.zeros((k, 0, 3, m))  # not kept in the cache
+    arrays.update(loss_vib_none=entry["loss_vib_none"], n_values=entry["n_values"],
+                  v_saturation=entry["v_saturation"])  # fmt: skip
+    return Front.from_arrays(arrays, cached=True)
+
+
+def set_bounds(
+    suite: Any,
+    name: str,
+    loss_vib_none: np.ndarray,
+    cache: Path | None,
+    multipliers: np.ndarray = MULTIPLIERS,
+    log: Callable[[str], None] = lambda _: None,
+) -> tuple[SetFloor, list[Front]]:
+    """The floor of set `name` and its members' fronts (module docstring).
+
+    Args:
+        suite: a `train.harness.Suite`.
+        name: the set.
+        loss_vib_none: (B,) each member's loss_vib without control (the harness's "none"
+            run: its score denominators); the efforts e_ik follow from it.
+        cache: the cache file (None: no cache, always solved).
+        multipliers: (K,) μ_k.
+
+    Returns the `SetFloor` and the B `Front`s (voltages not kept when read from the cache).
+    """
+    s = suite.set(name)
+    drive = suite.drives[name]
+    m = suite.nominal.actuator_matrix.shape[-2]
+    n_values = 3 * m * s.n_samples
+    efforts = set_efforts(multipliers, loss_vib_none, n_values)  # (B, K)
+    key = conditions_key(suite, multipliers)
+    # One section per conditions key: other conditions (another dtype, weights or grid)
+    # add their own section and never overwrite the committed fronts.
+    payload = _read(cache) if cache is not None else {}
+    sections = payload.get("conditions", {}) if payload.get("format") == _FORMAT else {}
+    stored = dict(sections.get(key, {}))
+    fronts, solved = [], 0
+    for b, member_id in enumerate(s.member_ids()):
+        content = _content(member_id)
+        entry = stored.get(content)
+        if entry is not None and np.allclose(entry["efforts"], efforts[b], rtol=1e-9, atol=0):
+            fronts.append(_from_json(entry, m))
+            continue
+        log(f"  bound: solving {member_id} ({s.n_samples} periods, {len(multipliers)} efforts)")
+        member_drive = jax.tree.map(lambda x: x[b], drive)  # noqa: B023
+        initial = None if s.initial_state is None else jax.tree.map(lambda x: x[b], s.initial_state)  # noqa: B023
+        front = bound_front(s.member(b), member_drive, initial, efforts[b], suite.config.weights)
+        stored[content] = _to_json(front)
+        fronts.append(front)
+        solved += 1
+        if cache is not None:  # written after each member: an interrupted build keeps its work
+            sections = {**sections, key: stored}
+            write_json(cache, {"format": _FORMAT, "conditions": sections}, indent=0)
+    none = np.asarray([f.loss_vib_none for f in fronts])
+    if not np.allclose(none, loss_vib_none, rtol=1e-8, atol=0):
+        raise ValueError(
+            f"set {name!r}: the bound's uncontrolled loss_vib {none} differs from the "
+            f"harness's {np.asarray(loss_vib_none)}: not the same members or objective"
+        )
+    return set_floor(fronts, loss_vib_none), fronts
+
+
+def bound_fractions(scores, budgets, fronts: list[Front], loss_vib_none) -> np.ndarray:
+    """Each member's `flexjax.metrics.bound_fraction` at its own budget b (V): the score's
+    bound there is the certified floor of its front over loss_vib_none (0 where b = 0)."""
+    return np.asarray([
+        bound_fraction(score, front.floor_at(b) / none, b)
+        for score, b, front, none in zip(scores, budgets, fronts, loss_vib_none, strict=True)
+    ])  # fmt: skip
+
+
+def suite_bounds(
+    suite: Any,
+    loss_vib_none: Mapping[str, np.ndarray],
+    cache: Path | None,
+    log: Callable[[str], None] = lambda _: None,
+) -> dict[str, tuple[SetFloor, list[Front], np.ndarray]]:
+    """`set_bounds` of every set: set name → (floor, fronts, loss_vib_none)."""
+    out = {}
+    for s in suite.sets:
+        t0 = time.perf_counter()
+        floor, fronts = set_bounds(suite, s.name, loss_vib_none[s.name], cache, log=log)
+        solved = sum(not f.cached for f in fronts)
+        log(f"bound of {s.name}: {s.size} members ({solved} solved) in "
+            f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
+        out[s.name] = (floor, fronts, np.asarray(loss_vib_none[s.name]))
+    return out
