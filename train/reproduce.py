@@ -41,6 +41,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from matplotlib.figure import Figure
 
 import flexjax as fj
 from flexjax.control import modal_coordinates, no_control
@@ -527,10 +528,6 @@ def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
 
 def write_figures(sim: CaseResult, exp: CaseResult, out: Path) -> list[Path]:
     """Figs. 5, 6, 8–12 of the paper as PNG files in `out`; returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     paths: list[Path] = []
     styles = {"uncontrolled": dict(color="0.6", lw=1.3), "controlled": dict(color="C3", lw=0.6)}
@@ -539,14 +536,14 @@ def write_figures(sim: CaseResult, exp: CaseResult, out: Path) -> list[Path]:
         fig.tight_layout()
         path = out / name
         fig.savefig(path, dpi=110)
-        plt.close(fig)
         paths.append(path)
 
     def stop_line(ax, case: CaseResult) -> None:
         ax.axvline(case.motion_end_s, color="k", ls=":", lw=0.8)
 
     # Fig. 5: w(3L/4) of the three links, simulation case.
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    fig = Figure(figsize=(8, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     for i, ax in enumerate(axes):
         for tag, run in (("uncontrolled", sim.uncontrolled), ("EMC", sim.controlled)):
             w = probe_deflection(run.q, sim.probe_shapes)[:, i] * 1e3
@@ -564,7 +561,8 @@ def write_figures(sim: CaseResult, exp: CaseResult, out: Path) -> list[Path]:
     finish(fig, "fig05_deflection_three_links.png")
 
     # Fig. 6: first three modal responses of link 1 (filter estimates), simulation case.
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    fig = Figure(figsize=(8, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     for j, ax in enumerate(axes):
         for tag, run in (("uncontrolled", sim.uncontrolled), ("EMC", sim.controlled)):
             x = run.q_hat[:, 0, j] * sim.probe_shapes[0, j] * 1e3
@@ -583,7 +581,8 @@ def write_figures(sim: CaseResult, exp: CaseResult, out: Path) -> list[Path]:
 
     # Figs. 8–10: sensor voltages of link 1, experiment case.
     for k, (number, where) in enumerate(((8, "quarter"), (9, "mid"), (10, "three-quarter"))):
-        fig, ax = plt.subplots(figsize=(8, 3.5))
+        fig = Figure(figsize=(8, 3.5))
+        ax = fig.subplots()
         for tag, run in (("uncontrolled", exp.uncontrolled), ("controlled", exp.controlled)):
             ax.plot(exp.t, run.v_sensor[:, 0, k], label=tag, **styles[tag])
         stop_line(ax, exp)
@@ -596,7 +595,8 @@ def write_figures(sim: CaseResult, exp: CaseResult, out: Path) -> list[Path]:
     # Figs. 11–12: spectra of q̂_11 and q̂_12, experiment case.
     dt = float(exp.t[1] - exp.t[0])
     for j, number in ((0, 11), (1, 12)):
-        fig, ax = plt.subplots(figsize=(8, 3.5))
+        fig = Figure(figsize=(8, 3.5))
+        ax = fig.subplots()
         for tag, run in (("uncontrolled", exp.uncontrolled), ("controlled", exp.controlled)):
             freqs, amp = amplitude_spectrum(run.q_hat[:, 0, j] * exp.probe_shapes[0, j] * 1e3, dt)
             band = freqs <= 400

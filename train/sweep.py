@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
+from tqdm import tqdm
 
 import flexjax
 from flexjax.control import emc_gains, modal_feedback
@@ -265,7 +266,6 @@ def _progress(total: int, done: int, quiet: bool):
     bar = None
     if not quiet:
         try:
-            from tqdm import tqdm
 
             bar = tqdm(total=total, initial=done, unit="chunk", desc="sweep")
         except ImportError:

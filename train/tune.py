@@ -52,11 +52,14 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
 from jax.sharding import Mesh
+from tqdm import tqdm
 
 import flexjax
 from flexjax.gains_file import save_gains
@@ -64,6 +67,7 @@ from flexjax.objective import ObjectiveWeights
 from flexjax.trajectories import describe_trajectory
 from flexjax.tuning import EMCTuning, IMSCTuning, OptimizerConfig, WeightingTuning
 
+from .files import write_text
 from .learners.emc import (
     PROFILES,
     Profile,
@@ -198,6 +202,54 @@ def _check_divisible(profile: Profile, n_devices: int) -> None:
             )
 
 
+def _progress(bar: Any, log: Callable, config: OptimizerConfig, rejected: list[str]) -> Callable:
+    """The optimizer's per-step callback: the progress bar, and each rejected step's
+    message (appended to `rejected` and shown)."""
+
+    def progress(record: Any) -> None:
+        if not record.accepted:
+            message = (
+                f"step {record.step} rejected: {record.reason} "
+                f"(update scale now {record.step_scale * config.backtrack:g})"
+            )
+            rejected.append(message)
+            (bar.write if bar is not None else log)(message)
+        if bar is not None:
+            bar.update(1)
+            post = {"loss": f"{record.loss:.4g}"}
+            if record.validation is not None:
+                post["val"] = f"{record.validation:.4g}"
+            bar.set_postfix(post)
+
+    return progress
+
+
+def _configuration(
+    argv: list[str] | None, args: argparse.Namespace, profile: Profile, problem: Any,
+    n_devices: int, weights: ObjectiveWeights, config: OptimizerConfig, result: Any,
+    table: dict,
+) -> dict[str, Any]:  # fmt: skip
+    """The gains file's record of how they were tuned."""
+    return {
+        "command": "python -m train.tune " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "profile": dataclasses.asdict(profile),
+        "seed": args.seed,
+        "splits": ["train", "validation", "test"],
+        "trajectory_hashes": problem.hashes,
+        "velocity": "ideal",
+        "dtype": "float64",
+        "devices": n_devices,
+        "plant_preset": "paper-simulation",
+        "plant_spread": dataclasses.asdict(problem.spread),
+        "trajectory_mix": dataclasses.asdict(problem.mix),
+        "train_trajectories": [describe_trajectory(t) for t in problem.trajectories["train"]],
+        "objective": dataclasses.asdict(weights),
+        "optimizer": dataclasses.asdict(config),
+        "start": {"name": "paper_emc", "ratios": problem.paper_ratios.tolist()},
+        "result": {**result.summary(), "held_out": held_out_json(table)["held_out"]},
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     """Tune, write the gains, the loss curve and the held-out table."""
     args = build_parser().parse_args(argv)
@@ -243,27 +295,10 @@ def main(argv: list[str] | None = None) -> int:
         f"train {train.size} members × {train.n_samples} samples, validation "
         f"{validation.size}, test {problem.batches['test'].size}; compiling ..."
     )
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.steps, desc="tuning", unit="step", file=sys.stderr)
+    bar = None if args.no_progress else tqdm(total=config.steps, desc="tuning", unit="step",
+                                             file=sys.stderr)  # fmt: skip
     rejected: list[str] = []
-
-    def progress(record) -> None:
-        if not record.accepted:
-            message = (
-                f"step {record.step} rejected: {record.reason} "
-                f"(update scale now {record.step_scale * config.backtrack:g})"
-            )
-            rejected.append(message)
-            (bar.write if bar is not None else log)(message)
-        if bar is not None:
-            bar.update(1)
-            post = {"loss": f"{record.loss:.4g}"}
-            if record.validation is not None:
-                post["val"] = f"{record.validation:.4g}"
-            bar.set_postfix(post)
+    progress = _progress(bar, log, config, rejected)
 
     tune_start = time.perf_counter()
     try:
@@ -292,24 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     controllers = {"paper_emc": problem.paper_emc, "imsc": problem.imsc, tuned_name: tuned}
     table = evaluate_held_out(controllers, held_out_suite(problem, weights), mesh)
 
-    configuration = {
-        "command": "python -m train.tune " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "profile": dataclasses.asdict(profile),
-        "seed": args.seed,
-        "splits": ["train", "validation", "test"],
-        "trajectory_hashes": problem.hashes,
-        "velocity": "ideal",
-        "dtype": "float64",
-        "devices": n_devices,
-        "plant_preset": "paper-simulation",
-        "plant_spread": dataclasses.asdict(problem.spread),
-        "trajectory_mix": dataclasses.asdict(problem.mix),
-        "train_trajectories": [describe_trajectory(t) for t in problem.trajectories["train"]],
-        "objective": dataclasses.asdict(weights),
-        "optimizer": dataclasses.asdict(config),
-        "start": {"name": "paper_emc", "ratios": problem.paper_ratios.tolist()},
-        "result": {**result.summary(), "held_out": held_out_json(table)["held_out"]},
-    }
+    configuration = _configuration(argv, args, profile, problem, n_devices, weights, config,
+                                   result, table)  # fmt: skip
     path = save_gains(
         out,
         tuned,
@@ -331,15 +350,13 @@ def main(argv: list[str] | None = None) -> int:
         f"trajectories of the test split × {profile.test_plants} plant draws, seed "
         f"{args.seed}; ideal modal velocity, float64)\n"
     )
-    (out.parent / "table.md").write_text(header + "\n" + text + "\n")
+    write_text(out.parent / "table.md", header + "\n" + text + "\n")
     print(header)
     print(text)
     if rejected:
         print("\nrejected steps:\n" + "\n".join(rejected))
     if args.json:
-        json_path = Path(args.json)
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        json_path.write_text(json.dumps(held_out_json(table), indent=1, allow_nan=False) + "\n")
+        write_text(Path(args.json), json.dumps(held_out_json(table), indent=1, allow_nan=False) + "\n")
     print(
         f"\ngains → {path}; loss curve → {curve}; table → {out.parent / 'table.md'}; "
         f"runtime {elapsed:.1f} s (optimisation {tune_s:.1f} s), flexjax {flexjax.__version__}"

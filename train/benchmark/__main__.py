@@ -1,4 +1,4 @@
-"""The RL-vs-EMC benchmark: can a learned vibration controller beat efficient modal control?
+"""The main job: the benchmark's fronts across voltage budgets against the bound.
 
     python -m train.benchmark [--out results/benchmark] [--quick] [--agents agents]
 
@@ -6,27 +6,22 @@ One command, no flags needed. It
 
 1. builds the test suite (`train.harness`: the paper circle, held-out random smooth and
    point-to-point moves, and a perturbed-plant set; 1 ms control period, "estimated"
-   modal velocity from the sensors, the same sensor noise for all, float64);
-2. designs the classical controllers at those conditions: IMSC and paper EMC (MODEL.md
-   §6, λ = 3.39e−3, ratios from the uncontrolled paper circle), and paper EMC with ideal
-   velocity (privileged, marked);
-3. tunes EMC by gradient descent through whole trajectories (`flexjax.tuning`, the
-   `train.tune` profile sizes: "default", or "quick" with `--quick`) at the same
-   conditions, on the sampler's training and validation splits (never a test member);
-4. loads the RL agents produced by `python -m train.rl` (`agents/<algo>/model.zip` with
-   its `config.json` and `metrics.json` beside it, for every algo present), or, when
-   none is present, trains PPO for a short run (`--train-timesteps`);
-5. evaluates everything with the harness (RL agents through the environment), adds the
-   clipped rows — each RL agent and tuned EMC with their voltage clipped to
-   paper EMC's peak voltage on each member (`*_clipped`) — and writes into `--out`: `table.md` and
-   `table.csv` (one row per controller, `controller` column, mean and `.std` of every
-   metric over the nominal sets), `table_perturbed.csv`, `results.json`, `report.md`
-   (which controller wins which metric, plainly) and the plots `metrics.png`,
-   `time_response.png` and `spectra.png`.
+   modal velocity from the sensors, the same sensor noise for all, float64) and checks
+   its members against the frozen test set (`train.benchmark.testset`);
+2. designs the classical controllers at those conditions (IMSC, paper EMC, paper EMC
+   with ideal velocity, privileged) and reads the tuned EMC gains and the tuned FIR
+   feedforward + EMC from the committed artefacts (`--retune`: tune again into `--out`);
+3. loads the RL agents of `python -m train.rl` (`agents/<algo>/…`), or trains a short
+   PPO run when there are none;
+4. evaluates everything with the harness and adds the clipped rows (`*_clipped`: voltage
+   clipped, member by member, to paper EMC's peak voltage);
+5. solves (or reads) the bound of every set (MODEL.md §7), sweeps every family of
+   `train.benchmark.registry` over its knob, checks every run above its member's floor,
+   and writes into `--out`: `fronts.csv`, `fronts.png`, `table.md`, `table.csv`,
+   `table_perturbed.csv`, `results.json`, `report.md` and the plots.
 
-The metrics are MODEL.md §7's (`flexjax.metrics`) plus `loss`, the tuning objective that
-is also minus the RL return (`flexjax.objective`). Lower is better except for the
-reductions.
+`--quick` is the CI profile: the quick set sizes (a prefix of every frozen set) and the
+registry's quick knob grids, with the same committed artefacts.
 """
 
 from __future__ import annotations
@@ -38,6 +33,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +41,10 @@ import jax
 import numpy as np
 
 from ..files import write_text
-from ..harness import HarnessConfig, evaluate, make_suite
+from ..harness import HarnessConfig, Suite, evaluate, make_suite
 from ..learners import fir_emc as tune_ff
 from ..learners.sb3 import train
-from . import compare, families, floor, fronts, learned, robustness, testset
+from . import compare, families, floor, fronts, learned, registry, robustness, testset
 from .candidates import (
     _agent_dirs,
     check_artefact_unseen,
@@ -83,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m train.benchmark", description=__doc__.split("\n")[0]
     )
     p.add_argument("--out", default=DEFAULT_OUT, help="output folder (default %(default)s)")
-    p.add_argument("--quick", action="store_true", help="CI profile: small sets, quick tuning")
+    p.add_argument("--quick", action="store_true", help="CI profile: small sets, quick knob grids, the committed artefacts")
     p.add_argument(
         "--agents", default=DEFAULT_AGENTS, help="folder of train.rl runs, <algo>/model.zip"
     )
@@ -105,128 +101,80 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.devices:
-        flags = os.environ.get("XLA_FLAGS", "")
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={args.devices}"
-    # A script may set JAX's configuration; the library never does.
-    jax.config.update("jax_enable_x64", True)
 
-    start = time.perf_counter()
-    log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
-    try:
-        sizes = testset.QUICK if args.quick else {}
-        config = HarnessConfig(sensor_noise=args.noise, seed=args.seed, **sizes)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    log("building the test suite ...")
-    suite = make_suite(config)
-    frozen = args.seed == 0
-    if frozen:  # the default members are the frozen test set: refuse any drift
-        checked = testset.check(suite)
-        log(f"members match the frozen test set {testset.CURRENT}: {checked}")
-    candidates = classical_candidates(suite)
-    tuning, tuned_family = None, {}
-    if not args.no_tune:
-        # The committed artefact holds the default profile's tuned gains; a quick run tunes
-        # with the quick profile. Whatever is tuned is written to --out, never over the
-        # committed file (copy it there to commit a retuning).
-        read = None if args.quick or args.retune else families.tuned_path(testset.CURRENT)
-        tuned_family, tuning = families.tuned_candidates(
-            suite, candidates["paper_emc"], profile="quick" if args.quick else "default",
-            artefact=read, retune=args.retune, write=out / "tuned_emc.json", log=log,
-        )  # fmt: skip
-        candidates["tuned_emc"] = tuned_family[suite.config.weights.effort]
+def _log(*parts: Any) -> None:
+    print(*parts, file=sys.stderr, flush=True)
+
+
+def _tuned(
+    args: argparse.Namespace, suite: Suite, paper_emc: Any, out: Path, log: Callable
+) -> tuple[dict[float, Any], dict[str, Any] | None, dict[str, dict[float, Any]]]:
+    """Tuned EMC (effort → candidate) with its tuning summaries, and the tuned FIR
+    feedforward + EMC (family → effort → candidate), read from the committed artefacts;
+    with `--retune` tuned again (the quick profile's sizes with `--quick`) and written to
+    `--out`, never over the committed files."""
+    if args.no_tune:
+        return {}, None, {}
+    profile = "quick" if args.quick and args.retune else "default"
+    tuned_emc, tuning = families.tuned_candidates(
+        suite, paper_emc, efforts=tuple(sorted(registry.family("tuned_emc").knobs(args.quick))),
+        profile=profile, artefact=None if args.retune else families.tuned_path(testset.CURRENT),
+        retune=args.retune, write=out / "tuned_emc.json", log=log,
+    )  # fmt: skip
     tuned_ff: dict[str, dict[float, Any]] = {}
-    if not args.no_tune and not args.no_fronts:
-        # FIR feedforward + EMC, tuned jointly (train.tune_ff): read from the committed
-        # artefact (the default profile) in every run; --retune tunes again into --out.
-
-        efforts = tune_ff.FF_EFFORTS[:: 2 if args.quick else 1]  # quick: a decade apart
+    if not args.no_fronts:
+        committed = families.tuned_ff_path(testset.CURRENT)
         for preview in tune_ff.PREVIEWS:
-            tuned_ff[f"tuned_ff_emc_p{preview}"] = tune_ff.tuned_ff_emc_candidates(
-                suite, preview, efforts, artefact=None if args.retune else families.tuned_ff_path(testset.CURRENT),
+            name = f"tuned_ff_emc_p{preview}"
+            tuned_ff[name] = tune_ff.tuned_ff_emc_candidates(
+                suite, preview, tuple(sorted(registry.family(name).knobs(args.quick))),
+                artefact=None if args.retune else committed,
                 retune=args.retune, write=out / "tuned_ff_emc.json", log=log,
             )  # fmt: skip
-        check_artefact_unseen(
-            suite, families.tuned_ff_path(testset.CURRENT) if not args.retune else out / "tuned_ff_emc.json"
-        )
+        check_artefact_unseen(suite, committed if not args.retune else out / "tuned_ff_emc.json")
+    return tuned_emc, tuning, tuned_ff
 
-    agents = {} if args.no_rl else _agent_dirs(Path(args.agents))
+
+def _agents(
+    args: argparse.Namespace, out: Path, log: Callable
+) -> tuple[dict[str, list[Any]], dict[str, list[Any]], bool]:
+    """The RL agents' harness policies (algo → one per seed), their training metadata, and
+    whether a short PPO run was trained here because `--agents` held none."""
+    if args.no_rl:
+        return {}, {}, False
+    agents = _agent_dirs(Path(args.agents))
     trained_here = False
-    if not agents and not args.no_rl:
-
+    if not agents:
         log(f"no agent in {args.agents}/: a short PPO training run ...")
-        path = train(
-            "ppo", out / "agents" / "ppo", quick=args.quick, timesteps=args.train_timesteps
-        )
+        path = train("ppo", out / "agents" / "ppo", quick=args.quick, timesteps=args.train_timesteps)
         agents, trained_here = {"ppo": [Path(path)]}, True
-    seeds, rl_meta = rl_candidates(agents, log) if agents else ({}, {})
-    policies = {algo: per_seed[0] for algo, per_seed in seeds.items()}  # the table: seed 0
-    candidates.update(policies)
-    profile = None if args.no_tune else ("quick" if args.quick else "default")
-    unseen = check_test_members_unseen(suite, profile, rl_meta)
-    log(f"test members unseen in training: {unseen['test']} test trajectories against "
-        f"{unseen['training']} training and validation ones (content hashes)")  # fmt: skip
+    seeds, rl_meta = rl_candidates(agents, log)
+    return seeds, rl_meta, trained_here
 
-    mesh = None
-    if args.devices:
-        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
-    log("evaluating ...")
-    evaluation = evaluate(suite, candidates, mesh=mesh, keep_records=True, log=log)
 
-    # Equal-voltage comparisons: RL agents and tuned EMC held, member by member, to the
-    # peak voltage paper EMC used on that member.
+def _clipped(
+    suite: Suite, evaluation: Any, candidates: Mapping[str, Any], policies: Mapping[str, Any]
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Paper EMC's peak voltage per set and member (V), and the clipped candidates: each
+    RL agent and tuned EMC held, member by member, to it."""
     vmatch = {
         name: np.asarray(
             [m["v_peak"] or suite.config.saturation for m in evaluation.runs["paper_emc"][name]]
         )
         for name in evaluation.runs["paper_emc"]
     }
-    matched = {}
-    for algo, policy in policies.items():
-        matched[f"{algo}_clipped"] = dataclasses.replace(policy, voltage_limit=vmatch)
+    matched = {f"{algo}_clipped": dataclasses.replace(policy, voltage_limit=vmatch)
+               for algo, policy in policies.items()}  # fmt: skip
     if "tuned_emc" in candidates:
         matched["tuned_emc_clipped"] = dataclasses.replace(
             candidates["tuned_emc"], voltage_limit=vmatch
         )
-    extra = evaluate(suite, matched, mesh=mesh, keep_records=True, log=log, reference=evaluation)
-    evaluation.runs.update(extra.runs)
-    evaluation.records.update(extra.records)
+    return vmatch, matched
 
-    comparison = None
-    if not args.no_fronts:
-        cache = floor.cache_path(testset.CURRENT) if frozen else out / "bound.json"
-        # The quick profile thins the knob grids: LQG's effort and the allocated LQG's μ a
-        # decade apart, the privileged families' μ two decades apart.
-        step = 4 if args.quick else 1
-        comparison = compare.run(
-            suite, evaluation, seeds, cache, tuned_family, tuning or {}, log=log,
-            tuned_ff=tuned_ff, lqg_efforts=families.LQG_EFFORTS[::step],
-            privileged_multipliers=families.PRIVILEGED_MULTIPLIERS[::step],
-            lqg_multipliers=families.LQG_MULTIPLIERS[::step],
-        )  # fmt: skip
 
-    studied = None
-    if args.robustness:
-        # The front-runners at one budget: each family at its default knob (paper EMC's λ,
-        # about 0.27 V on the paper circle; tuned EMC at the default effort; the agents).
-        chosen = {n: c for n, c in candidates.items() if n != "none" and not c.privileged}
-        log(f"robustness: {', '.join(chosen)} against σ and a one-sample delay ...")
-        studied = robustness.run(config, chosen, log=log, suite=suite)
-
-    names = list(candidates) + list(matched)
-    privileged = {n for n, c in {**candidates, **matched}.items() if c.privileged}
-    nominal_sets = tuple(s.name for s in suite.sets if not s.perturbed)
-    table = summaries(evaluation, names, nominal_sets)
-    perturbed = summaries(evaluation, names, ("perturbed",))
-    per_set = {s.name: summaries(evaluation, names, (s.name,)) for s in suite.sets}
-
-    header = (
+def _header(args: argparse.Namespace, argv: list[str] | None, suite: Suite) -> str:
+    config = suite.config
+    return (
         f"# RL vs EMC benchmark{' (quick profile)' if args.quick else ''}\n\n"
         f"Nominal sets: {', '.join(f'{s.name} ({s.size})' for s in suite.sets if not s.perturbed)}; "
         f"perturbed: {suite.set('perturbed').size if any(s.perturbed for s in suite.sets) else 0} "
@@ -236,7 +184,29 @@ def main(argv: list[str] | None = None) -> int:
         f"{config.seed}. Clipped rows (`*_clipped`, a clip, not an equal budget): voltage clipped, member by member, to "
         f"paper EMC's peak voltage on that member. Command: "
         f"`{' '.join(['python -m train.benchmark', *(argv if argv is not None else sys.argv[1:])])}`."
-    )
+    )  # fmt: skip
+
+
+def _report(
+    args: argparse.Namespace,
+    out: Path,
+    header: str,
+    suite: Suite,
+    evaluation: Any,
+    names: list[str],
+    privileged: set[str],
+    policies: Mapping[str, Any],
+    rl_meta: Mapping[str, Any],
+    tuning: dict[str, Any] | None,
+    comparison: compare.Comparison | None,
+    studied: Any,
+) -> tuple[dict, dict, dict]:
+    """Write the tables, the report and the plots; returns the nominal, perturbed and
+    per-set summaries."""
+    nominal_sets = tuple(s.name for s in suite.sets if not s.perturbed)
+    table = summaries(evaluation, names, nominal_sets)
+    perturbed = summaries(evaluation, names, ("perturbed",))
+    per_set = {s.name: summaries(evaluation, names, (s.name,)) for s in suite.sets}
     write_text(out / "table.md", header + "\n\n" + markdown_table(table, privileged) + "\n")
     write_text(out / "table.csv", csv_text(table, privileged))
     write_text(out / "table_perturbed.csv", csv_text(perturbed, privileged))
@@ -268,7 +238,6 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_plots:
             robustness.plot(studied, out / "robustness.png", _save_figure)
             report += "\n![robustness](robustness.png)\n"
-    plots = []
     if not args.no_plots:
         best_rl = min(rl_names, key=lambda n: table[n]["loss"] or math.inf) if rl_names else None
         shown = ["none", "paper_emc", *(["tuned_emc"] if "tuned_emc" in table else [])]
@@ -276,6 +245,74 @@ def main(argv: list[str] | None = None) -> int:
         plots = _plots(out, suite, evaluation, table, shown)
         report += "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in plots) + "\n"
     write_text(out / "report.md", report)
+    return table, perturbed, per_set
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.devices:
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={args.devices}"
+    # A script may set JAX's configuration; the library never does.
+    jax.config.update("jax_enable_x64", True)
+    start = time.perf_counter()
+    log = _log
+    try:
+        sizes = testset.QUICK if args.quick else {}
+        config = HarnessConfig(sensor_noise=args.noise, seed=args.seed, **sizes)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log("building the test suite ...")
+    suite = make_suite(config)
+    frozen = args.seed == 0
+    if frozen:  # the default members are the frozen test set: refuse any drift
+        checked = testset.check(suite)
+        log(f"members match the frozen test set {testset.CURRENT}: {checked}")
+    candidates = classical_candidates(suite)
+    tuned_emc, tuning, tuned_ff = _tuned(args, suite, candidates["paper_emc"], out, log)
+    if tuned_emc:
+        candidates["tuned_emc"] = tuned_emc[suite.config.weights.effort]
+    seeds, rl_meta, trained_here = _agents(args, out, log)
+    policies = {algo: per_seed[0] for algo, per_seed in seeds.items()}  # the table: seed 0
+    candidates.update(policies)
+    profile = None if args.no_tune else ("quick" if args.quick and args.retune else "default")
+    unseen = check_test_members_unseen(suite, profile, rl_meta)
+    log(f"test members unseen in training: {unseen['test']} test trajectories against "
+        f"{unseen['training']} training and validation ones (content hashes)")  # fmt: skip
+
+    mesh = None
+    if args.devices:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
+    log("evaluating ...")
+    evaluation = evaluate(suite, candidates, mesh=mesh, keep_records=True, log=log)
+    vmatch, matched = _clipped(suite, evaluation, candidates, policies)
+    extra = evaluate(suite, matched, mesh=mesh, keep_records=True, log=log, reference=evaluation)
+    evaluation.runs.update(extra.runs)
+    evaluation.records.update(extra.records)
+
+    comparison = None
+    if not args.no_fronts:
+        cache = floor.cache_path(testset.CURRENT) if frozen else out / "bound.json"
+        inputs = registry.FamilyInputs(suite, tuned_emc, tuned_ff)
+        comparison = compare.run(suite, evaluation, seeds, cache, inputs, tuning or {},
+                                 quick=args.quick, log=log)  # fmt: skip
+
+    studied = None
+    if args.robustness:
+        # The front-runners at one budget: each family at its default knob (paper EMC's λ,
+        # about 0.27 V on the paper circle; tuned EMC at the default effort; the agents).
+        chosen = {n: c for n, c in candidates.items() if n != "none" and not c.privileged}
+        log(f"robustness: {', '.join(chosen)} against σ and a one-sample delay ...")
+        studied = robustness.run(config, chosen, log=log, suite=suite)
+
+    names = list(candidates) + list(matched)
+    privileged = {n for n, c in {**candidates, **matched}.items() if c.privileged}
+    header = _header(args, argv, suite)
+    table, perturbed, per_set = _report(args, out, header, suite, evaluation, names, privileged,
+                                        policies, rl_meta, tuning, comparison, studied)  # fmt: skip
     results = {
         "command": "python -m train.benchmark "
         + " ".join(argv if argv is not None else sys.argv[1:]),

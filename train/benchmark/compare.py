@@ -20,9 +20,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
+from tqdm import tqdm
 
 from ..harness import evaluate
-from . import families, floor, fronts, learned
+from . import floor, fronts, learned, registry
 
 __all__ = ["Comparison", "check_above_floor", "run", "report_section", "write_outputs"]
 
@@ -32,7 +34,7 @@ FLOOR_TOLERANCE = 1e-9  # relative to loss_vib of no control: round-off of the t
 @dataclasses.dataclass
 class Comparison:
     sweeps: list[fronts.Sweep]
-    bounds: dict[str, tuple[Any, list[Any], np.ndarray]]  # set → (SetFloor, fronts, L0)
+    bounds: dict[str, floor.SetBound]
     qs_share: dict[str, float]  # set → mean qs_share of its members
     tuning: dict[str, Any]
     checked_runs: int  # runs checked against their member's floor
@@ -42,7 +44,7 @@ class Comparison:
 
 def check_above_floor(
     runs: Mapping[str, Sequence[Mapping[str, Any]]],
-    bounds: Mapping[str, tuple[Any, list[Any], np.ndarray]],
+    bounds: Mapping[str, floor.SetBound],
     label: str,
 ) -> int:
     """Raise ValueError if a non-diverged run scores below its member's certified floor at
@@ -52,12 +54,12 @@ def check_above_floor(
     for set_name, members in runs.items():
         if set_name not in bounds:
             continue
-        _, member_fronts, none = bounds[set_name]
+        bound = bounds[set_name]
         for b, m in enumerate(members):
             if m["diverged"]:
                 continue
-            least = member_fronts[b].floor_at(m["v_rms"])
-            if m["loss_vib"] < least - FLOOR_TOLERANCE * none[b]:
+            least = bound.members[b].floor_at(m["v_rms"])
+            if m["loss_vib"] < least - FLOOR_TOLERANCE * bound.loss_vib_none[b]:
                 raise ValueError(
                     f"{label} on {set_name} member {b}: loss_vib {m['loss_vib']:.6g} at "
                     f"v_rms {m['v_rms']:.4g} V lies below the bound's floor {least:.6g}: "
@@ -72,23 +74,16 @@ def run(
     evaluation: Any,
     extra: Mapping[str, Sequence[Any]],
     cache: Path | None,
-    tuned: Mapping[float, Any],
+    inputs: registry.FamilyInputs,
     tuning: dict[str, Any],
-    lambdas: Sequence[float] = families.LAMBDAS,
+    quick: bool = False,
     log: Callable[[str], None] = print,
-    lqg_efforts: Sequence[float] = families.LQG_EFFORTS,
-    tuned_ff: Mapping[str, Mapping[float, Any]] | None = None,
-    privileged_multipliers: Sequence[float] = families.PRIVILEGED_MULTIPLIERS,
-    lqg_multipliers: Sequence[float] = families.LQG_MULTIPLIERS,
 ) -> Comparison:
-    """The bound of every set, the λ sweeps of paper EMC and IMSC, the feedforward's κ
-    sweep, LQG with preview (P = 0 and 10) over its effort, the privileged replay of the
-    nominal bound and LQG with full preview over the set multiplier, tuned EMC and the
-    tuned FIR feedforward + EMC (`tuned_ff`: family → effort → candidate) at their
-    efforts and one point per learned family of `extra` (name → its seeds' harness
-    candidates, e.g. the RL agents: the point averages the seeds, `train.learned`), all
-    scored against `evaluation`'s uncontrolled runs."""
-
+    """The bound of every set, every registered family (`registry.FAMILIES`) swept over
+    its knob's grid (`quick`: its quick grid) and one point per learned family of `extra`
+    (name → its seeds' harness candidates, e.g. the RL agents: the point averages the
+    seeds, `train.benchmark.learned`), all scored against `evaluation`'s uncontrolled
+    runs; every run is checked above its member's floor."""
     none = evaluation.runs["none"]
     losses = {name: np.asarray([m["loss_vib"] for m in runs]) for name, runs in none.items()}
     log("the bound of every set ...")
@@ -97,18 +92,9 @@ def run(
     for name, per_set in evaluation.runs.items():
         checked += check_above_floor(per_set, bounds, name)
 
-    from tqdm import tqdm
-
-    total = (
-        2 * len(lambdas)
-        + len(families.FF_SCALES)
-        + len(families.LQG_PREVIEWS) * len(lqg_efforts)
-        + 2 * len(privileged_multipliers)
-        + len(lqg_multipliers)
-        + sum(len(v) for v in (tuned_ff or {}).values())
-        + len(tuned)
-        + sum(len(seeds) for seeds in extra.values())
-    )
+    built = [(f, make) for f in registry.FAMILIES if (make := f.build(inputs)) is not None]
+    total = sum(len(f.knobs(quick)) for f, _ in built)
+    total += sum(len(seeds) for seeds in extra.values())
     bar = tqdm(total=total, desc="fronts", unit="candidate", file=sys.stderr, leave=False)
     shown = log
     log = lambda text: bar.write(text, file=sys.stderr)  # noqa: E731  (lines above the bar)
@@ -122,53 +108,16 @@ def run(
 
     shown(f"sweeping the families ({total} candidates at most) ...")
     sweeps = []
-    for family in ("paper_emc", "imsc"):
-        make = families.lambda_family(suite, family)
+    for f, make in built:
         sweeps.append(fronts.sweep(
-            family, "lambda", lambdas,
-            lambda lam, f=family, make=make: score(make(lam), f"{f}@{lam:g}"), bounds, log=log,
-        ))  # fmt: skip
-    ff_emc = families.feedforward_family(suite)
-    sweeps.append(fronts.sweep(
-        "ff_emc", "ff_scale", families.FF_SCALES,
-        lambda k: score(ff_emc(k), f"ff_emc@{k:g}"), bounds, log=log,
-    ))  # fmt: skip
-    for preview in families.LQG_PREVIEWS:
-        make = families.lqg_family(suite, preview)
-        name = f"lqg_p{preview}"
-        sweeps.append(fronts.sweep(
-            name, "effort", lqg_efforts,
-            lambda e, make=make, name=name: score(make(e), f"{name}@{e:g}"), bounds, log=log,
-        ))  # fmt: skip
-    problems = families.nominal_problems(suite)  # shared by the privileged families
-    allocated = families.lqg_allocated_family(suite, 10, problems)  # privileged: the plan's loss
-    sweeps.append(fronts.sweep(
-        "lqg_p10_allocated", "multiplier", lqg_multipliers,
-        lambda mu: score(allocated(mu), f"lqg_p10_allocated@{mu:g}"), bounds, log=log,
-    ))  # fmt: skip
-    for name, make in families.horizon_families(
-        suite, problems
-    ).items():  # privileged: the whole plan
-        sweeps.append(fronts.sweep(
-            name, "multiplier", privileged_multipliers,
-            lambda mu, make=make, name=name: score(make(mu), f"{name}@{mu:g}"), bounds, log=log,
-        ))  # fmt: skip
-    if tuned:
-        sweeps.append(fronts.sweep(
-            "tuned_emc", "effort", sorted(tuned, reverse=True),
-            lambda e: score(tuned[e], f"tuned_emc@{e:g}"), bounds,
-            stop_at_divergence=False, log=log,
-        ))  # fmt: skip
-    for name, per_effort in (tuned_ff or {}).items():
-        sweeps.append(fronts.sweep(
-            name, "effort", sorted(per_effort, reverse=True),
-            lambda e, name=name, c=per_effort: score(c[e], f"{name}@{e:g}"), bounds,
-            stop_at_divergence=False, log=log,
+            f.name, f.knob, f.knobs(quick),
+            lambda knob, f=f, make=make: score(make(knob), f"{f.name}@{knob:g}"), bounds,
+            stop_at_divergence=f.stop_at_divergence, log=log,
         ))  # fmt: skip
     learned_runs = {}
     for name, seeds in extra.items():
         # Every seed is scored; the family's point averages each member over the seeds,
-        # so that no seed is picked after the fact (train.learned).
+        # so that no seed is picked after the fact (train.benchmark.learned).
         learned_runs[name] = [score(c, f"{name}_seed{k}") for k, c in enumerate(seeds)]
         effort = suite.config.weights.effort
         average = learned.seed_average(learned_runs[name])
@@ -206,15 +155,12 @@ def write_outputs(
     paths = [out / "fronts.csv"]
     if save_figure is None:
         return paths
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     n = len(set_names)
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 4.0), squeeze=False)
+    fig = Figure(figsize=(4.2 * n, 4.0))
+    axes = fig.subplots(1, n, squeeze=False)
     for ax, set_name in zip(axes[0], set_names, strict=True):
-        set_floor = comparison.bounds[set_name][0]
+        set_floor = comparison.bounds[set_name].floor
         budgets = np.logspace(-3, math.log10(max(20.0, float(set_floor.budget.max()))), 300)
         ax.fill_between(budgets, 0, set_floor.floor_at(budgets), color="0.85",
                         label="below the bound (unreachable)")  # fmt: skip
@@ -244,7 +190,6 @@ def write_outputs(
     axes[0][0].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     save_figure(fig, out / "fronts.png")
-    plt.close(fig)
     return [*paths, out / "fronts.png"]
 
 
@@ -309,7 +254,7 @@ def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
     privileged ones, whole plan), and the target: bound_fraction ≥ 0.9 for some causal
     P ≤ 10 family at every budget of `fronts.TARGET_BUDGETS` (0.03 … 5 V)."""
     budgets = fronts.REPORT_BUDGETS
-    previews = families.DECLARED_PREVIEW
+    previews = registry.DECLARED_PREVIEW
     privileged = {k: 0 for k, v in previews.items() if v is None}
     lines = ["### Headline by declared preview P", "",
              "Per budget b, the best family (highest bound_fraction; score / bound_fraction "
@@ -322,7 +267,7 @@ def preview_section(comparison: Comparison, set_names: Sequence[str]) -> list[st
              "|---|---|" + "---|" * len(budgets)]  # fmt: skip
     targets = []
     for set_name in set_names:
-        set_floor = comparison.bounds[set_name][0]
+        set_floor = comparison.bounds[set_name].floor
         for label, table, limit in (("P = 0", previews, 0), ("P = 10", previews, 10),
                                     ("privileged", privileged, 0)):  # fmt: skip
             cells = fronts.best_within_preview(comparison.sweeps, set_name, set_floor,
@@ -371,7 +316,7 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
              "run is checked above its floor); the headline by preview below does not "
              "interpolate.", ""]  # fmt: skip
     for set_name in set_names:
-        set_floor = comparison.bounds[set_name][0]
+        set_floor = comparison.bounds[set_name].floor
         table = fronts.budget_table(comparison.sweeps, set_name, set_floor, budgets)
         lines += [f"### {set_name}", "",
                   f"qs_share of no control: {comparison.qs_share.get(set_name, float('nan')):.3f}", "",
@@ -407,8 +352,9 @@ def report_section(comparison: Comparison, set_names: Sequence[str]) -> str:
     lines += learned_section(comparison, set_names)
     lines += ["Where the sweeps stopped (λ from 10 down, half a decade apart; LQG's effort "
               "e from 1e−2 down, a quarter decade apart; a decade with --quick):", ""]  # fmt: skip
+    reported = {f.name for f in registry.FAMILIES if f.stop_reported}
     for s in comparison.sweeps:
-        if s.knob_name != "lambda" and not s.family.startswith("lqg_p"):
+        if s.family not in reported:
             continue
         knob = "λ" if s.knob_name == "lambda" else "e"
         stop = ("no member diverged down to the grid's end" if s.first_diverged is None

@@ -53,7 +53,6 @@ from ..learners.emc import tune_emc
 from .testset import SETS
 
 __all__ = [
-    "DECLARED_PREVIEW",
     "FF_SCALES",
     "LAMBDAS",
     "LQG_EFFORTS",
@@ -77,13 +76,6 @@ FF_SCALES = tuple(float(x) for x in np.logspace(-2.0, 0.0, 9))  # ff_emc's κ, l
 TUNING_EFFORTS = (0.1, 100.0, 1000.0, 10000.0)  # the first is the objective's default
 # The privileged families' set multiplier μ (per V², as the bound's floor), least voltage
 # first.
-# The preview P each family declares (MODEL.md §6: samples n … n+P read); None: the
-# whole plan (privileged). A family with P = 0 is also a P = 10 controller.
-DECLARED_PREVIEW: dict[str, int | None] = {
-    "paper_emc": 0, "imsc": 0, "ff_emc": 0, "tuned_emc": 0, "lqg_p0": 0, "lqg_p10": 10,
-    "tuned_ff_emc_p0": 0, "tuned_ff_emc_p10": 10, "ppo": 0,
-    "replay_emc": None, "lqg_full": None, "lqg_p10_allocated": None,
-}  # fmt: skip
 PRIVILEGED_MULTIPLIERS = tuple(float(x) for x in np.logspace(2.0, -3.0, 11))
 # LQG's effort e (1/V² per period and patch, the bound's unit), least voltage first, and
 # its filter's process noise σ_f, chosen on validation members by `train.lqg_design`.

@@ -27,7 +27,7 @@ import json
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -161,13 +161,22 @@ def bound_fractions(scores, budgets, fronts: list[Front], loss_vib_none) -> np.n
     ])  # fmt: skip
 
 
+class SetBound(NamedTuple):
+    """One set's bound: the set's floor, each member's front, and each member's loss_vib of
+    no control (the floor's allocation and the bound fractions' reference)."""
+
+    floor: SetFloor
+    members: list[Front]  # (B,) one per member
+    loss_vib_none: np.ndarray  # (B,)
+
+
 def suite_bounds(
     suite: Any,
     loss_vib_none: Mapping[str, np.ndarray],
     cache: Path | None,
     log: Callable[[str], None] = lambda _: None,
-) -> dict[str, tuple[SetFloor, list[Front], np.ndarray]]:
-    """`set_bounds` of every set: set name → (floor, fronts, loss_vib_none)."""
+) -> dict[str, SetBound]:
+    """`set_bounds` of every set: set name → its `SetBound`."""
     out = {}
     for s in suite.sets:
         t0 = time.perf_counter()
@@ -175,5 +184,5 @@ def suite_bounds(
         solved = sum(not f.cached for f in fronts)
         log(f"bound of {s.name}: {s.size} members ({solved} solved) in "
             f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
-        out[s.name] = (floor, fronts, np.asarray(loss_vib_none[s.name]))
+        out[s.name] = SetBound(floor, fronts, np.asarray(loss_vib_none[s.name]))
     return out

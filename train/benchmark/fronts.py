@@ -107,10 +107,10 @@ def points_of(
         point = FrontPoint(family, knob, set_name, scores, v_rms,
                            max(float(m["v_peak"]) for m in members))  # fmt: skip
         if bounds is not None and set_name in bounds:
-            floor, fronts, none = bounds[set_name]
-            fractions = bound_fractions(scores, v_rms, fronts, none)
+            bound = bounds[set_name]
+            fractions = bound_fractions(scores, v_rms, bound.members, bound.loss_vib_none)
             budget = point.budget
-            at = bound_fraction(point.score, floor.floor_at(budget), budget)
+            at = bound_fraction(point.score, bound.floor.floor_at(budget), budget)
             point = dataclasses.replace(point, bound_fractions=tuple(fractions.tolist()),
                                         set_bound_fraction=at)  # fmt: skip
         out.append(point)

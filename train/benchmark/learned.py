@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from flexjax.metrics import BOOTSTRAP_RESAMPLES, CONFIDENCE, pooled_v_rms
 
@@ -117,12 +118,9 @@ def learning_curves(
     over the zero action's on the same episodes (the validation pool; the loss includes
     the effort term, so it is the score's analogue, not the test score) against env steps
     and against wall-clock seconds. `meta`: algo → per seed {"metrics": metrics.json}."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig = Figure(figsize=(10, 3.8))
+    axes = fig.subplots(1, 2)
     for i, (algo, seeds) in enumerate(meta.items()):
         for k, entry in enumerate(seeds):
             metrics = entry.get("metrics") or {}
@@ -146,7 +144,6 @@ def learning_curves(
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
     return path
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from flexjax.metrics import amplitude_spectrum, probe_deflection
 
@@ -22,16 +23,13 @@ def _save_figure(fig: Any, path: Path) -> None:
 
 
 def _plots(out: Path, suite: Any, evaluation: Any, table: dict, shown: list[str]) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
 
     paths = []
     keys = [k for k in TABLE_KEYS if k not in ("peak_residual_mm", "vib_energy")]
     names = list(table)
-    fig, axes = plt.subplots(3, 3, figsize=(13, 9))
+    fig = Figure(figsize=(13, 9))
+    axes = fig.subplots(3, 3)
     for ax, key in zip(axes.flat, keys, strict=False):
         means = [table[n].get(key) for n in names]
         stds = [table[n].get(f"{key}.std") for n in names]
@@ -58,13 +56,13 @@ def _plots(out: Path, suite: Any, evaluation: Any, table: dict, shown: list[str]
     fig.tight_layout()
     paths.append(out / "metrics.png")
     _save_figure(fig, paths[-1])
-    plt.close(fig)
 
     circle = suite.set("paper_circle")
     t = np.arange(circle.n_samples) * suite.params.control_period
     stop = float(circle.motion_end_s[0])
     probe = np.asarray(suite.nominal.probe_shapes)
-    fig, (ax_w, ax_z, ax_v) = plt.subplots(3, 1, figsize=(10, 8))
+    fig = Figure(figsize=(10, 8))
+    (ax_w, ax_z, ax_v) = fig.subplots(3, 1)
     zoom = (t >= stop - 0.01) & (t <= stop + 0.15)  # the residual vibration after the stop
     for i, name in enumerate(shown):
         rec = evaluation.records[name]["paper_circle"]
@@ -82,9 +80,9 @@ def _plots(out: Path, suite: Any, evaluation: Any, table: dict, shown: list[str]
     fig.tight_layout()
     paths.append(out / "time_response.png")
     _save_figure(fig, paths[-1])
-    plt.close(fig)
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
     for i, name in enumerate(shown):
         q_hat = suite.modal_estimate("paper_circle", evaluation.records[name]["paper_circle"])[0]
         for j, ax in enumerate(axes):
@@ -101,5 +99,4 @@ def _plots(out: Path, suite: Any, evaluation: Any, table: dict, shown: list[str]
     fig.tight_layout()
     paths.append(out / "spectra.png")
     _save_figure(fig, paths[-1])
-    plt.close(fig)
     return paths

@@ -27,6 +27,7 @@ from typing import Any
 
 import jax.numpy as jnp
 import numpy as np
+from matplotlib.figure import Figure
 
 from flexjax.control import delayed, delayed_init
 
@@ -192,16 +193,13 @@ def plot(result: Robustness, path: Path, save_figure: Callable[[Any, Path], None
     interval) against σ in mV on a linear axis from 0, one line per candidate, its
     delayed variant dashed in the same colour; a diverged cell leaves a gap and an ×
     at the top of the panel. Written by `save_figure(fig, path)`; returns `path`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     rows = {(r["sigma_v"], r["candidate"], r["set"]): r for r in to_rows(result)}
     bases = list(dict.fromkeys(n.removesuffix(DELAY_SUFFIX) for n in result.names))
     x = 1e3 * np.asarray(result.sigmas)
     n = len(result.set_names)
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.8), squeeze=False)
+    fig = Figure(figsize=(4.2 * n, 3.8))
+    axes = fig.subplots(1, n, squeeze=False)
     for ax, set_name in zip(axes[0], result.set_names, strict=True):
         for name in result.names:
             base = name.removesuffix(DELAY_SUFFIX)
@@ -227,5 +225,4 @@ def plot(result: Robustness, path: Path, save_figure: Callable[[Any, Path], None
     fig.suptitle("Robustness: score against sensor noise; dashed: one-sample delay (× diverged)")
     fig.tight_layout()
     save_figure(fig, path)
-    plt.close(fig)
     return path

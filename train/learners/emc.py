@@ -11,6 +11,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from matplotlib.figure import Figure
 
 import flexjax as fj
 from flexjax.control import modal_feedback, modal_filter_matrix
@@ -307,12 +308,9 @@ def held_out_json(table: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 def write_loss_curve(result, path: Path, title: str) -> Path:
     """Training loss per step, validation loss at its evaluations, rejected steps."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     steps = [0] + [r.step for r in result.history if r.accepted]
     losses = [result.initial_loss] + [r.loss for r in result.history if r.accepted]
     ax.plot(steps, losses, "C0.-", lw=1, ms=3, label="training loss")
@@ -335,7 +333,6 @@ def write_loss_curve(result, path: Path, title: str) -> Path:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 

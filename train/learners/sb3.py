@@ -43,8 +43,21 @@ import time
 from pathlib import Path
 from typing import Any
 
+import gymnasium
 import jax
 import numpy as np
+import stable_baselines3
+import torch
+from stable_baselines3 import PPO, SAC, TD3
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CheckpointCallback,
+    EvalCallback,
+)
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.utils import set_random_seed
+from stable_baselines3.common.vec_env import VecMonitor, VecNormalize, sync_envs_normalization
 
 from envs.sb3 import FlexPPMSB3VecEnv
 from flexjax import __version__ as flexjax_version
@@ -191,7 +204,6 @@ def _adapter() -> type:
 
 
 def _make_venv(n_envs: int, env_kwargs: dict[str, Any], held_out: bool) -> Any:
-    from stable_baselines3.common.vec_env import VecMonitor
 
 
     cls = _adapter() if held_out else FlexPPMSB3VecEnv
@@ -216,7 +228,6 @@ class _ZeroAgent:
 
 
 def _evaluate(agent: Any, eval_env: Any, episodes: int) -> list[float]:
-    from stable_baselines3.common.evaluation import evaluate_policy
 
     rewards, _ = evaluate_policy(
         agent,
@@ -235,11 +246,6 @@ def _evaluate(agent: Any, eval_env: Any, episodes: int) -> list[float]:
 def _callbacks(
     out: Path, algo: str, profile: Profile, n_envs: int, eval_env: Any, best_so_far: float
 ) -> tuple[list[Any], Any]:
-    from stable_baselines3.common.callbacks import (
-        BaseCallback,
-        CheckpointCallback,
-        EvalCallback,
-    )
 
     class SaveBestStats(BaseCallback):
         """On a new best evaluation: the VecNormalize statistics it was scored with."""
@@ -310,7 +316,6 @@ def _callbacks(
 
 
 def _algo_class(algo: str) -> type:
-    from stable_baselines3 import PPO, SAC, TD3
 
     return {"ppo": PPO, "sac": SAC, "td3": TD3}[algo]
 
@@ -318,7 +323,6 @@ def _algo_class(algo: str) -> type:
 def _new_model(
     algo: str, venv: Any, hyperparameters: dict[str, Any], seed: int, tensorboard: str | None
 ) -> Any:
-    import torch
 
     own = ("action_noise_sigma", "lr_schedule")  # ours, not SB3 keyword arguments
     kwargs = {k: v for k, v in hyperparameters.items() if k not in own}
@@ -326,7 +330,6 @@ def _new_model(
     if hyperparameters.get("lr_schedule", "constant") == "linear":
         kwargs["learning_rate"] = _Linear(kwargs["learning_rate"])
     if "action_noise_sigma" in hyperparameters:
-        from stable_baselines3.common.noise import NormalActionNoise
 
         n = venv.action_space.shape[0]
         sigma = hyperparameters["action_noise_sigma"]
@@ -394,9 +397,6 @@ def _save_model(model: Any, path: Path) -> None:
 
 
 def _versions() -> dict[str, str]:
-    import gymnasium
-    import stable_baselines3
-    import torch
 
 
     return {
@@ -509,9 +509,6 @@ def train(
     training environments. `torch` is set to one thread (a reproducible CPU run); JAX's
     configuration is the caller's (float64 if x64 is enabled).
     """
-    import torch
-    from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import VecNormalize, sync_envs_normalization
 
     algo = _check_algo(algo)
     timesteps = _check_count("timesteps", timesteps)
@@ -545,16 +542,7 @@ def train(
 
     start = time.perf_counter()
     gamma = profile.hyperparameters["gamma"]
-    train_env = _make_venv(n_envs, env_kwargs, held_out=False)
-    if resumed is not None and resumed.stats is not None:
-        train_env = VecNormalize.load(str(resumed.stats), train_env)
-        train_env.training = True
-    else:
-        train_env = VecNormalize(train_env, norm_obs=True, norm_reward=True, gamma=gamma)
-    train_env.seed(seed)
-    eval_env = _make_venv(eval_kwargs["scenario_pool"], eval_kwargs, held_out=True)
-    eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
-    eval_env.seed(seed + 1)
+    train_env, eval_env = _environments(n_envs, env_kwargs, eval_kwargs, gamma, seed, resumed)
 
     if resumed is not None:
         model = _load_for_resume(algo, resumed, train_env, tensorboard)
@@ -573,32 +561,8 @@ def train(
     )
     build_s = time.perf_counter() - start
 
-    config = {
-        "algo": algo,
-        "env_id": ENV_ID,
-        "seed": seed,
-        "quick": bool(quick),
-        "timesteps": total,
-        "n_envs": n_envs,
-        "hyperparameters": hyperparameters,
-        "vecnormalize": {
-            "norm_obs": True,
-            "norm_reward": True,
-            "gamma": gamma,
-            "clip_obs": float(train_env.clip_obs),
-        },
-        "env_kwargs": env_kwargs,
-        "eval_env_kwargs": eval_kwargs,
-        "eval_episodes": eval_env.num_envs,
-        "eval_freq": profile.eval_freq,
-        "checkpoint_freq": profile.checkpoint_freq,
-        "train_pool": list(TRAIN_POOL),
-        "validation_pool": list(VALIDATION_POOL),
-        "resumed_from": str(resumed.model) if resumed is not None else None,
-        "jax_x64": _jax_x64(),
-        "torch_threads": torch.get_num_threads(),
-        "versions": _versions(),
-    }
+    config = _run_config(algo, seed, quick, total, n_envs, hyperparameters, gamma, train_env,
+                         eval_env, env_kwargs, eval_kwargs, profile, resumed)  # fmt: skip
     _write_json(out / "config.json", config)
 
     learn_start = time.perf_counter()
@@ -629,6 +593,73 @@ def train(
         best, best_step = float(np.mean(final)), int(model.num_timesteps)
     elif best_step is None:  # the best evaluation came from before the resume
         best_step = previous.get("best_timestep")
+    metrics = _run_metrics(algo, model, final, zero, episodes, best, best_step, evaluation,
+                           previous, trained, learn_s, build_s, start)  # fmt: skip
+    _write_json(out / "metrics.json", metrics)
+    train_env.close()
+    eval_env.close()
+    return out
+
+
+def _environments(
+    n_envs: int, env_kwargs: dict, eval_kwargs: dict, gamma: float, seed: int, resumed: Any
+) -> tuple[Any, Any]:
+    """The normalised training environments (statistics of a resumed run read back) and
+    the held-out evaluation environments (one episode each, statistics frozen)."""
+    train_env = _make_venv(n_envs, env_kwargs, held_out=False)
+    if resumed is not None and resumed.stats is not None:
+        train_env = VecNormalize.load(str(resumed.stats), train_env)
+        train_env.training = True
+    else:
+        train_env = VecNormalize(train_env, norm_obs=True, norm_reward=True, gamma=gamma)
+    train_env.seed(seed)
+    eval_env = _make_venv(eval_kwargs["scenario_pool"], eval_kwargs, held_out=True)
+    eval_env = VecNormalize(eval_env, training=False, norm_obs=True, norm_reward=False)
+    eval_env.seed(seed + 1)
+    return train_env, eval_env
+
+
+def _run_config(
+    algo: str, seed: int, quick: bool, total: int, n_envs: int, hyperparameters: dict,
+    gamma: float, train_env: Any, eval_env: Any, env_kwargs: dict, eval_kwargs: dict,
+    profile: Profile, resumed: Any,
+) -> dict[str, Any]:  # fmt: skip
+    """The run's `config.json`: what reproduces it."""
+    return {
+        "algo": algo,
+        "env_id": ENV_ID,
+        "seed": seed,
+        "quick": bool(quick),
+        "timesteps": total,
+        "n_envs": n_envs,
+        "hyperparameters": hyperparameters,
+        "vecnormalize": {
+            "norm_obs": True,
+            "norm_reward": True,
+            "gamma": gamma,
+            "clip_obs": float(train_env.clip_obs),
+        },
+        "env_kwargs": env_kwargs,
+        "eval_env_kwargs": eval_kwargs,
+        "eval_episodes": eval_env.num_envs,
+        "eval_freq": profile.eval_freq,
+        "checkpoint_freq": profile.checkpoint_freq,
+        "train_pool": list(TRAIN_POOL),
+        "validation_pool": list(VALIDATION_POOL),
+        "resumed_from": str(resumed.model) if resumed is not None else None,
+        "jax_x64": _jax_x64(),
+        "torch_threads": torch.get_num_threads(),
+        "versions": _versions(),
+    }
+
+
+def _run_metrics(
+    algo: str, model: Any, final: list[float], zero: list[float], episodes: int, best: float,
+    best_step: int | None, evaluation: Any, previous: dict, trained: int, learn_s: float,
+    build_s: float, start: float,
+) -> dict[str, Any]:  # fmt: skip
+    """The run's `metrics.json`: final and best held-out returns against the zero action,
+    the evaluation history (the resumed run's before it) and the wall-clock."""
     steps, results = evaluation.evaluations_timesteps, evaluation.evaluations_results
     walls = evaluation.clock.wall_s
     walls = walls if len(walls) == len(steps) else [None] * len(steps)
@@ -636,7 +667,7 @@ def train(
         {"timestep": int(t), "mean_reward": float(np.mean(r)), "wall_s": w}
         for t, r, w in zip(steps, results, walls, strict=True)
     ]
-    metrics = {
+    return {
         "algo": algo,
         "timesteps": int(model.num_timesteps),
         "final_mean_reward": float(np.mean(final)),
@@ -655,10 +686,6 @@ def train(
         "build_s": build_s,
         "wall_time_s": time.perf_counter() - start,
     }
-    _write_json(out / "metrics.json", metrics)
-    train_env.close()
-    eval_env.close()
-    return out
 
 
 def _save_replay(model: Any, tmp: str) -> None:
