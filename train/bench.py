@@ -4,7 +4,7 @@ One JSON object with
 
 - the plant's keys (`flexjax.bench.run`: rollout throughput on one and two devices, the
   NumPy and SciPy baselines, gradients), `plant_steps_per_s` the headline;
-- the tuning keys (`train.tune.bench_keys`: `tune_grad_over_forward` and its memory);
+- the tuning keys (`train.learners.speed.bench_keys`: `tune_grad_over_forward` and its memory);
 - the environment keys (`envs.bench.bench_keys`: the single env against Pendulum-v1, the
   native vector env, and `functional_env_steps_per_s` with its ratio to the plant,
   `functional_env_vs_plant`);
@@ -23,7 +23,7 @@ import math
 
 import jax
 
-from .learners.speed import run
+from .learners.speed import all_keys
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     # A script may set JAX's configuration; the library never does.
     jax.config.update("jax_enable_x64", not args.float32)
-    report = run(quick=args.quick)
+    report = all_keys(quick=args.quick)
     clean = {
         k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in report.items()
     }

@@ -1,4 +1,5 @@
-"""TODO docstring."""
+"""`python -m train.floor [--quick]`: solve the bound of every member of the frozen test
+set into its cache (`train.benchmark.floor`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""TODO docstring."""
+"""`python -m train.lqg_design [--quick]`: choose LQG's Kalman process noise σ_f on
+validation members (`train.benchmark.lqg_design.select_force_noise`)."""
 
 from __future__ import annotations
 

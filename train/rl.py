@@ -1,4 +1,5 @@
-"""TODO docstring."""
+"""`python -m train.rl --algo ppo|sac|td3 [--quick] [--resume DIR] [--export DIR]`:
+train a stable-baselines3 agent on the native vector env (`train.learners.sb3`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""TODO docstring."""
+"""`python -m train.tune_ff [--profile default|quick] [--previews 0 10] [--efforts ...]
+[--retune] [--artefact PATH] [--evaluate]`: tune the FIR feedforward + EMC
+(`train.learners.fir_emc`) into its artefact."""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""TODO docstring."""
+"""The benchmark's candidates at their default knobs (none, IMSC, paper EMC, paper EMC with
+ideal velocity), the saved RL agents as harness policies, and the checks that no test
+member was seen in tuning or training (content hashes)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""TODO docstring."""
+"""The benchmark's figures at each family's default knob: the metrics' bars, the paper
+circle's time response and the modal estimates' spectra; written atomically."""
 
 from __future__ import annotations
 

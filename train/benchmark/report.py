@@ -1,4 +1,6 @@
-"""TODO docstring."""
+"""The benchmark's tables and report text at each family's default knob: mean ± std of
+`TABLE_KEYS` per controller (Markdown and CSV), the winners per metric, the learned
+controllers' verdicts against paper EMC, the perturbed-plant rows."""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""TODO docstring."""
+"""`score(candidate)`: an outside controller on the frozen test set, exactly as the
+benchmark scores its own (the harness, the bound, the same metrics); a `ScoreTable` of one
+`SetRow` per set."""
 
 from __future__ import annotations
 

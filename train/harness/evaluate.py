@@ -1,4 +1,6 @@
-"""TODO docstring."""
+"""The one evaluator: `evaluate(suite, candidates)` runs every candidate on every member set
+(no control first: the references) and `set_metrics` turns each set's records into
+MODEL.md §7's metrics by the same code for every candidate."""
 
 from __future__ import annotations
 

@@ -1,4 +1,9 @@
-"""TODO docstring."""
+"""The two ways to run a candidate, one record format: `Classical` (a `flexjax.control` law
+batched on the plant by `flexjax.rollout_batch`, optionally sharded over a mesh) and
+`Policy` (any `act(obs (B, n_obs) float32) -> actions (B, n_act)` stepped through
+`envs.functional.step`, vmapped over the members). Both run `flexjax.loop.control_step`
+and return `Records`; both draw member b's sensor noise from the same key
+(`envs.functional.episode_key` of the member's reset key)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""TODO docstring."""
+"""EMC (or IMSC, or the modal weighting) tuned by gradient descent through whole
+trajectories: the run's `Profile` sizes, the training, validation and test batches from
+the sampler's splits (MODEL.md §5's plant spread), `tune_gains` (`flexjax.tuning`),
+`tune_emc` at a suite's conditions for the benchmark, and the held-out table."""
 
 from __future__ import annotations
 

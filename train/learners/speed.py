@@ -1,4 +1,7 @@
-"""TODO"""
+"""The learners' speed keys for `python -m train.bench`: tuning's gradient over forward
+pass and memory, the functional environment against the plant, the analytic policy
+gradient over the forward pass; each a ratio against a baseline run in the same process.
+`all_keys` adds the plant's and the environments' keys."""
 
 
 from __future__ import annotations
@@ -258,7 +261,7 @@ def apg_keys(quick: bool = False) -> dict:
     }
 
 
-def run(quick: bool = False) -> dict:
+def all_keys(quick: bool = False) -> dict:
     """Every key (see the module docstring)."""
 
     report = plant_keys(quick=quick)
