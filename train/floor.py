@@ -11,7 +11,7 @@ import numpy as np
 
 from .benchmark import testset
 from .benchmark.floor import cache_path, suite_bounds
-from .harness import HarnessConfig, evaluate, make_suite
+from .harness import HarnessConfig, evaluate, make_suite, profiles
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,7 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # a script may; the library never does
 
-    suite = make_suite(HarnessConfig(**(testset.QUICK if args.quick else {})))
+    suite = make_suite(HarnessConfig(**profiles.suite_sizes(args.quick)))
     testset.check(suite)
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     none = evaluate(suite, {}).runs["none"]

@@ -68,6 +68,7 @@ from flexjax.trajectories import describe_trajectory
 from flexjax.tuning import EMCTuning, IMSCTuning, OptimizerConfig, WeightingTuning
 
 from .files import write_text
+from .harness import profiles
 from .learners.emc import (
     PROFILES,
     Profile,
@@ -162,7 +163,7 @@ def _mesh(devices_wanted: int):
 
 
 def _profile(args) -> Profile:
-    profile = PROFILES["quick" if args.quick else "default"]
+    profile = PROFILES[profiles.name(args.quick)]
     changes = {
         "steps": args.steps,
         "learning_rate": args.lr,

@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 
 from .benchmark import families, testset
-from .harness import HarnessConfig, make_suite
+from .harness import HarnessConfig, make_suite, profiles
 from .learners.fir_emc import (
     FF_EFFORTS,
     PREVIEWS,
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.evaluate:
 
         log("building the test suite ...")
-        test = make_suite(HarnessConfig(**(testset.QUICK if args.quick_suite else {})))
+        test = make_suite(HarnessConfig(**profiles.suite_sizes(args.quick_suite)))
         candidates = {}
         for preview in args.previews:
             family = tuned_ff_emc_candidates(

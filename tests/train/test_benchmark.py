@@ -8,9 +8,10 @@ import json
 
 import pytest
 
-from train.benchmark import __main__ as benchmark
-from train.benchmark import candidates, report
 from train import harness as H
+from train.benchmark import __main__ as benchmark
+from train.benchmark import candidates
+from train.benchmark import report as report_module
 from train.learners.sb3 import load_policy, train
 
 EXPECTED = {
@@ -43,7 +44,7 @@ def test_quick_benchmark_writes_every_output(run):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     rows = list(csv.DictReader((out / "table.csv").open()))
     assert {r["controller"] for r in rows} == EXPECTED
-    for key in report.TABLE_KEYS:
+    for key in report_module.TABLE_KEYS:
         assert key in rows[0] and f"{key}.std" in rows[0]
     privileged = {r["controller"] for r in rows if r["privileged"] == "1"}
     assert privileged == {"paper_emc_ideal"}
@@ -88,7 +89,7 @@ def test_saved_agent_reproduces_the_benchmarks_numbers(run):
     evaluation = H.evaluate(suite, {"ppo": policy})
     assert evaluation.member_ids == results["member_ids"]
     summary = evaluation.summary("ppo")
-    for key in report.TABLE_KEYS:
+    for key in report_module.TABLE_KEYS:
         expected = results["table"]["ppo"][key]
         if isinstance(expected, str):  # "inf" in JSON
             assert summary[key] == float(expected), key
@@ -129,8 +130,8 @@ def test_a_tuned_artefact_that_saw_a_test_member_is_refused(tmp_path):
     """`check_artefact_unseen` reads the tuned FIR artefact's recorded tuning trajectories
     and refuses one that holds a test member's content hash (here the paper circle's)."""
     from flexjax.trajectories import PaperCircle, trajectory_hash
-    from train.harness import HarnessConfig, make_suite
     from train.benchmark.testset import SETS
+    from train.harness import HarnessConfig, make_suite
 
     suite = make_suite(HarnessConfig(n_random_smooth=0, n_point_to_point=0, n_perturbed=0))
 

@@ -14,8 +14,15 @@ import pytest
 
 from flexjax.bound import bound_front, voltage_schedule
 from train.benchmark import compare, families, floor, fronts
-from train.harness import lambda_candidate
-from train.harness import Classical, HarnessConfig, Policy, evaluate, make_suite, zero_policy
+from train.harness import (
+    Classical,
+    HarnessConfig,
+    Policy,
+    evaluate,
+    lambda_candidate,
+    make_suite,
+    zero_policy,
+)
 
 MULTIPLIERS = np.logspace(-3.0, 3.0, 13)
 

@@ -35,12 +35,12 @@ from tests.flexjax._reference import (
     mode_shape,
     pinned_free_roots,
 )
+from train import harness as H
 from train.benchmark import __main__ as benchmark
+from train.benchmark.candidates import classical_candidates
 from train.learners import emc as tune
 from train.learners import sb3 as rl
-from train import harness as H
 from train.learners.emc import TUNING_SEED
-from train.benchmark.candidates import classical_candidates
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = dict(n_random_smooth=1, n_point_to_point=1, n_perturbed=1)
@@ -257,7 +257,7 @@ def test_test_members_are_disjoint_from_training_and_validation():
             sets[pool[0]] += EnvConfig(**rl.env_kwargs_for(size, pool)).trajectories()
     hashes = check_disjoint(sets)  # raises naming the sets that share a trajectory
     assert trajectory_hash(PaperCircle()) in hashes["test"]
-    n_rl = rl.PROFILES["ppo", False].train_pool
+    n_rl = rl.PROFILES["ppo", "default"].train_pool
     assert len(set(hashes["train"])) >= n_rl and len(set(hashes["validation"])) > 0
     # The check is on content: the same trajectory under two names is refused.
     with pytest.raises(ValueError, match="disjoint"):

@@ -15,11 +15,10 @@ import flexjax as fj
 from flexjax.control import delayed, delayed_init, modal_feedback, no_control
 from flexjax.loop import SensorNoise
 from flexjax.presets import SIMULATION_WEIGHTING
-from train.benchmark import families
-from train.harness import lambda_candidate
 from train import harness as H
 from train.benchmark import robustness as R
 from train.benchmark.fronts import FrontPoint
+from train.harness import lambda_candidate
 
 # The paper circle and one point-to-point move: the shortest suite with a feedback-heavy
 # member (the circle) and one whose motion is short.

@@ -13,10 +13,11 @@ from flexjax.control import no_control
 from flexjax.metrics import bound_fraction, pooled_v_rms, summarize
 from flexjax.presets import SIMULATION_WEIGHTING
 from train.benchmark import floor, testset
-from train.harness import lambda_candidate
-from train.harness import Classical, HarnessConfig, evaluate, make_suite
-from train.benchmark.score import QUICK, score
+from train.benchmark.score import score
+from train.harness import Classical, HarnessConfig, evaluate, lambda_candidate, make_suite, profiles
 from train.score import main
+
+QUICK = profiles.suite_sizes(profiles.QUICK)
 
 SETS = ("paper_circle", "random_smooth", "point_to_point", "perturbed")
 

@@ -7,9 +7,9 @@ import pytest
 
 from flexjax.randomize import PlantSpread
 from train.benchmark import testset
-from train.harness import HarnessConfig, make_suite
+from train.harness import HarnessConfig, make_suite, profiles
 
-QUICK = testset.QUICK
+QUICK = profiles.suite_sizes(profiles.QUICK)
 
 
 @pytest.fixture(scope="module")

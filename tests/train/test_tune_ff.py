@@ -25,9 +25,9 @@ from flexjax.loop import SensorNoise
 from flexjax.plant import PlantState
 from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
 from flexjax.tuning import RobustBatch
-from train.learners import fir_emc as tune_ff
 from train.harness import make_member_set, noise_keys, run_classical
 from train.harness.suite import _broadcast_plants
+from train.learners import fir_emc as tune_ff
 
 PREVIEW = 2
 

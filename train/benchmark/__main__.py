@@ -41,7 +41,7 @@ import jax
 import numpy as np
 
 from ..files import write_text
-from ..harness import HarnessConfig, Suite, evaluate, make_suite
+from ..harness import HarnessConfig, Suite, evaluate, make_suite, profiles
 from ..learners import fir_emc as tune_ff
 from ..learners.sb3 import train
 from . import compare, families, floor, fronts, learned, registry, robustness, testset
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     log = _log
     try:
-        sizes = testset.QUICK if args.quick else {}
+        sizes = profiles.suite_sizes(args.quick)
         config = HarnessConfig(sensor_noise=args.noise, seed=args.seed, **sizes)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -18,9 +18,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from ..harness import HarnessConfig, evaluate, make_suite
+from ..harness import HarnessConfig, evaluate, make_suite, profiles
 from . import families
-from .testset import QUICK
 
 CANDIDATES = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)  # σ_f, modal force per unit modal mass
 TIE = 1e-3  # mean scores within this relative distance of the least are a tie
@@ -36,7 +35,7 @@ def select_force_noise(
     """(σ_f with the least mean score (ties: the largest), σ_f → effort → set → score (nan: diverged)) on the
     validation members (module docstring); `quick`: the test set's quick sizes."""
 
-    config = HarnessConfig(split="validation", **(QUICK if quick else {}))
+    config = HarnessConfig(split="validation", **profiles.suite_sizes(quick))
     suite = make_suite(config)
     reference = evaluate(suite, {})
     table: dict[float, dict[float, dict[str, float]]] = {}

@@ -22,10 +22,10 @@ from ..harness import (
     Suite,
     evaluate,
     make_suite,
+    profiles,
 )
 from . import compare, floor, fronts, testset
 
-QUICK = testset.QUICK  # a prefix of v1
 ActFn = Callable[[np.ndarray], np.ndarray]
 
 
@@ -108,7 +108,7 @@ def _row(set_name: str, point: fronts.FrontPoint, n: int, n_diverged: int) -> Se
 def _reference(quick: bool, sensor_noise: float) -> tuple[Suite, Evaluation, dict[str, Any]]:
     """The checked suite, "none"'s evaluation and every set's bound (deterministic, so
     computed once per process and profile)."""
-    suite = make_suite(HarnessConfig(sensor_noise=sensor_noise, **(QUICK if quick else {})))
+    suite = make_suite(HarnessConfig(sensor_noise=sensor_noise, **profiles.suite_sizes(quick)))
     testset.check(suite)  # raises ValueError naming the first drifted member
     reference = evaluate(suite, {})
     losses = {k: np.asarray([m["loss_vib"] for m in v]) for k, v in reference.runs["none"].items()}

@@ -22,12 +22,10 @@ from flexjax.trajectories import describe_trajectory, trajectory_hash
 
 from ..files import ARTEFACTS, plain, write_json
 
-__all__ = ["CURRENT", "MEMBER_FIELDS", "QUICK", "SETS", "check", "freeze", "load"]
+__all__ = ["CURRENT", "MEMBER_FIELDS", "SETS", "check", "freeze", "load"]
 
 SETS = ARTEFACTS
 CURRENT = "v1"
-# The quick profile's set sizes (benchmark, score, floor): a prefix of every frozen set.
-QUICK = {"n_random_smooth": 2, "n_point_to_point": 2, "n_perturbed": 2}
 # Configuration fields that define the members or their drives (not the noise, the set
 # sizes of a prefix, or the objective's weights).
 MEMBER_FIELDS = ("control_period", "dt", "r_sim", "saturation", "spread", "point_to_point_s",

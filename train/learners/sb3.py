@@ -63,6 +63,7 @@ from envs.sb3 import FlexPPMSB3VecEnv
 from flexjax import __version__ as flexjax_version
 
 from ..files import atomic_write
+from ..harness import profiles
 
 ENV_ID = "flexjax/FlexPPM-v1"
 ALGOS = ("ppo", "sac", "td3")
@@ -160,15 +161,15 @@ _QUICK_OFF_POLICY = {
     "gradient_steps": 1,
 }
 
-PROFILES: dict[tuple[str, bool], Profile] = {
-    ("ppo", False): Profile(16, 60 * 16 * EPISODE_STEPS, 64, 16, 104_000, 416_000, _PPO),
-    ("sac", False): Profile(8, 150_000, 64, 16, 25_000, 50_000, _SAC),
-    ("td3", False): Profile(8, 150_000, 64, 16, 25_000, 50_000, _TD3),
-    ("ppo", True): Profile(
+PROFILES: dict[tuple[str, str], Profile] = {
+    ("ppo", profiles.DEFAULT): Profile(16, 60 * 16 * EPISODE_STEPS, 64, 16, 104_000, 416_000, _PPO),
+    ("sac", profiles.DEFAULT): Profile(8, 150_000, 64, 16, 25_000, 50_000, _SAC),
+    ("td3", profiles.DEFAULT): Profile(8, 150_000, 64, 16, 25_000, 50_000, _TD3),
+    ("ppo", profiles.QUICK): Profile(
         4, 2_048, 4, 2, 1_024, 1_024, {**_PPO, "n_steps": 256, "batch_size": 256, "n_epochs": 2}
     ),
-    ("sac", True): Profile(4, 1_024, 4, 2, 1_024, 512, {**_SAC, **_QUICK_OFF_POLICY}),
-    ("td3", True): Profile(4, 1_024, 4, 2, 1_024, 512, {**_TD3, **_QUICK_OFF_POLICY}),
+    ("sac", profiles.QUICK): Profile(4, 1_024, 4, 2, 1_024, 512, {**_SAC, **_QUICK_OFF_POLICY}),
+    ("td3", profiles.QUICK): Profile(4, 1_024, 4, 2, 1_024, 512, {**_TD3, **_QUICK_OFF_POLICY}),
 }
 
 
@@ -502,7 +503,7 @@ def train(
     progress: bool = False,
     randomize: bool = False,
 ) -> Path:
-    """Train `algo` on FlexPPM-v1 (profile `PROFILES[algo, quick]`) and write the run
+    """Train `algo` on FlexPPM-v1 (profile `PROFILES[algo, profiles.name(quick)]`) and write the run
     directory `out` (default results/rl/<algo>); returns it.
 
     `timesteps` is the run's total (a resumed run trains the difference), `n_envs` the
@@ -518,7 +519,7 @@ def train(
     seed = int(seed)
     resumed = _resolve_resume(resume, algo) if resume is not None else None
     out = Path(out) if out is not None else Path(DEFAULT_OUT) / algo
-    profile = PROFILES[algo, bool(quick)]
+    profile = PROFILES[algo, profiles.name(quick)]
     n_envs = n_envs or profile.n_envs
     total = timesteps or profile.timesteps
     if resumed is not None and resumed.config is not None:
