@@ -32,13 +32,7 @@ import numpy as np
 from jax.sharding import Mesh
 from tqdm import tqdm
 
-import flexjax
-from flexjax.control import emc_gains, modal_feedback
-from flexjax.metrics import find_divergence
-from flexjax.params import PlantParams
-from flexjax.plant import patch_deflection
-from flexjax.presets import PAPER_RATIOS
-from flexjax.rollout import rollout_batch
+from .studies.sweep import chunk_rows, evaluator
 
 DEFAULT_OUT = "results/sweep/sweep.csv"
 COLUMNS = (
@@ -142,8 +136,7 @@ def _completed_chunks(path: Path, settings: dict, chunk_sizes: list[int]) -> int
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.devices:
-        if "jax" in sys.modules:
-            raise SystemExit("error: --devices must be set before JAX is imported")
+        # XLA reads its flags when the backend starts, not when jax is imported.
         flags = os.environ.get("XLA_FLAGS", "")
         os.environ["XLA_FLAGS"] = (
             f"{flags} --xla_force_host_platform_device_count={args.devices}".strip()
@@ -165,45 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = _settings(args)
     done = _completed_chunks(path, settings, [len(c) for c in chunks])
 
-    params = PlantParams()
-    nominal = flexjax.model_constants(params)
-    trajectory = flexjax.PaperCircle(n_rev=args.n_rev, rest=args.rest)
-    scenario = flexjax.sample_motion(trajectory, params.geometry, params.dt, params.substeps)
-    ratios = jnp.asarray(PAPER_RATIOS)
-    # The plants differ from the nominal one in ω and the amplifier limit only.
-    plant_axes = jax.tree.map(lambda _: None, nominal).replace(omega=0, v_saturation=0)
-
-    def record(constants, sample):
-        w = patch_deflection(constants, sample.state.q)
-        return {
-            "probe": jnp.einsum("lr,lr->l", constants.probe_shapes, sample.state.q),
-            "w_max": jnp.max(jnp.abs(w)),
-            "v_sq": jnp.sum(sample.v_act**2),
-            "v_max": jnp.max(jnp.abs(sample.v_act)),
-            "cost": sample.cost,  # the period's cost (the default objective)
-            "finite": jnp.all(jnp.isfinite(sample.state.q))
-            & jnp.all(jnp.isfinite(sample.state.q_dot)),
-        }
-
-    def evaluate(weighting, saturation, error):
-        # The controller is designed on the nominal plant; the plant's frequencies are off.
-        gains = jax.vmap(lambda lam: emc_gains(nominal, ratios, weighting=lam))(weighting)
-        plants = nominal.replace(
-            omega=nominal.omega * (1 + error)[:, None, None],
-            v_saturation=saturation.astype(nominal.omega.dtype),
-        )
-        # Rigid forcing depends on the plant's modes: integrate it per perturbed plant.
-        drives = jax.vmap(flexjax.rigid_drive, in_axes=(None, plant_axes))(scenario, plants)
-        in_axes = {"constants": plant_axes, "drive": 0, "controller_params": 0}
-        return rollout_batch(
-            plants, drives, modal_feedback, gains, None, None, record, in_axes=in_axes,
-            mesh=mesh,
-        ).recorded  # fmt: skip
-
-    run = jax.jit(evaluate)
-    t = np.asarray(scenario.t_samples[:-1])
-    period = params.control_period
-    moving = t < trajectory.motion_time
+    run, t, moving, period = evaluator(args.n_rev, args.rest, mesh)
     progress = _progress(len(chunks), done, args.quiet)
     with path.open("a", newline="") as handle:
         if done == 0 and handle.tell() == 0:
@@ -215,29 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             padded = chunk + [chunk[-1]] * (args.chunk - size)  # one shape: one compilation
             columns = [jnp.asarray([p[k] for p in padded]) for k in range(3)]
             out = jax.device_get(run(*columns))
-            rows = []
-            for j in range(size):
-                w = out["probe"][j]  # (N_c, 3) m
-                bad_t = find_divergence(
-                    t, out["w_max"][j][:, None], np.where(out["finite"][j], 0.0, np.nan)
-                )
-                diverged = bad_t is not None
-                rows.append({
-                    "point": index * args.chunk + j,
-                    "chunk": index,
-                    "weighting": chunk[j][0],
-                    "v_saturation": chunk[j][1],
-                    "frequency_error": chunk[j][2],
-                    "loss": None if diverged else float(out["cost"][j].sum()),
-                    "rms_motion_mm": None if diverged else 1e3 * float(np.sqrt(np.mean(w[moving] ** 2, axis=0)).mean()),
-                    "rms_residual_mm": None if diverged else 1e3 * float(np.sqrt(np.mean(w[~moving] ** 2, axis=0)).mean()),
-                    "peak_residual_mm": None if diverged else 1e3 * float(np.abs(w[~moving]).max()),
-                    "v_peak": None if diverged else float(out["v_max"][j].max()),
-                    "v_rms": None if diverged else float(np.sqrt(out["v_sq"][j].mean() / 9)),
-                    "control_energy": None if diverged else float(out["v_sq"][j].sum() * period),
-                    "diverged": int(diverged),
-                    "diverged_at_s": bad_t,
-                })  # fmt: skip
+            rows = chunk_rows(out, chunk, index * args.chunk, index, t, moving, period)
             handle.write("".join(_format_row(r) for r in rows))
             handle.flush()
             os.fsync(handle.fileno())

@@ -15,7 +15,7 @@ pytest.importorskip("matplotlib")
 import flexjax as fj  # noqa: E402
 from flexjax.control import no_control  # noqa: E402
 from flexjax.rollout import rollout  # noqa: E402
-from train.reproduce import reproduce
+from train import reproduce
 
 FIGURES = (
     "fig05_deflection_three_links.png",
