@@ -27,15 +27,15 @@ uses "estimated" velocity instead. Float64.
 Default profile: 1.3 s scenarios (1.0 s of motion, 0.3 s rest); training 12 scenarios
 × 2 plant draws = 24 rollouts, validation 6 × 2, held-out test 8 × 2; 50 Adam steps at
 learning rate 0.1 (cosine decay to 0.01), gradient norm clipped at 1, validation every 5
-steps (patience 4), `checkpoint_every` = 50. About a minute on 2 CPU cores. `--quick`: 0.5 s
-scenarios, 4 / 2 / 3 rollouts, 6 steps (about 40 s).
+steps (patience 4), `checkpoint_every` = 50. `--quick`: 0.5 s scenarios, 4 / 2 / 3
+rollouts, 6 steps (timings in docs/performance.md).
 
 Writes the gains (`--out`, atomic JSON, `flexjax.gains_file`; load them with
 `python -m flexjax.simulate --gains FILE`), `loss_curve.png` and `table.md` beside it,
 and with `--json` the held-out table as {"held_out": {NAME: {METRIC: value}}} for NAME
 in paper_emc, imsc, tuned_emc (tuned_imsc or tuned_weighting with `--parametrisation`)
 and the metric keys of MODEL.md §7 (mean over the held-out members, spread as KEY.std)
-plus `loss`. `bench_keys()` gives the benchmark's tuning keys.
+plus `loss`. `train.learners.speed.bench_keys()` gives the tuning's speed keys.
 
 Devices: with more than one local device (`--devices N` forces N host devices, by
 XLA_FLAGS set before JAX starts its backend) the training and validation losses, value

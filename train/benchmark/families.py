@@ -1,23 +1,18 @@
-"""The controller families of the benchmark's fronts, each with its effort knob.
+"""The builders of the benchmark's controller families and their knob grids (the
+registry, `train.benchmark.registry`, names each family with its grid and builder):
 
-- `paper_emc` and `imsc` over the LQR weighting λ (`LAMBDAS`: a log grid from 10 down to
-  1e−6, half a decade apart, swept from the least voltage down to the first λ at which a
-  member diverges, `train.fronts.sweep`). paper EMC's ratios come from the uncontrolled
-  paper circle at the suite's conditions, as for the paper's λ.
-- `ff_emc` over the feedforward's scale κ (`FF_SCALES`, 0.01 … 1): κ × the model-based
-  canceller from the member's planned motion (P = 0) plus paper EMC at the paper's λ.
-- `tuned_emc` over the objective's effort weight (`TUNING_EFFORTS`): EMC tuned by
-  gradient descent through whole trajectories (`train.benchmark.tune_emc`) with the
-  objective's `effort` set to each value, from paper EMC's gains. The tuned gains are a
-  committed artefact (`train/benchmark_sets/<version>_tuned_emc.json`), read back
-  exactly; `--retune` (or a missing entry) tunes again and writes the file given.
+- `lambda_family` (in `train.harness.designs`): paper EMC and IMSC over the LQR
+  weighting λ (`LAMBDAS`, least voltage first);
+- `feedforward_family`: κ × the model-based canceller from the member's planned motion
+  (P = 0) plus paper EMC at the paper's λ, over κ (`FF_SCALES`);
+- `lqg_family`: the stationary LQG with preview P over its effort e (`LQG_EFFORTS`,
+  1/V² per period and patch, the bound's unit; one e for every member);
+- `lqg_allocated_family` and `horizon_families`: the privileged families over the set
+  multiplier μ (the bound's floor unit: member i's effort e_i = μ loss_vib_none,i / n_i);
+- `tuned_candidates`: EMC tuned at each effort weight of the objective
+  (`TUNING_EFFORTS`), read from the committed artefact (`tuned_path`) unless retuned.
 
-The objective's effort term is effort · mean((V/V_ref)²) per second; with V_ref = 10 V
-and 1 ms periods it equals the bound's e ΣV² at e = effort × 1.1e−6 /V², i.e. a set
-multiplier μ = e n / loss_vib_none ≈ 0.013 × effort / loss_vib_none on a 1.301 s member
-(n = 11,709 values): about 0.004 × effort on the paper circle and 0.06 × effort on a
-random smooth member. The default 0.1 barely prices voltage; 1e4 prices it about as the
-bound's floor does near 0.03–0.1 V.
+How the objective's effort weight relates to the bound's effort: docs/benchmark.md.
 """
 
 from __future__ import annotations

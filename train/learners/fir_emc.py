@@ -80,10 +80,7 @@ from .emc import TUNING_SEED, Profile, build_batches
 FIR_HISTORY = 4  # H: past samples each FIR reads (P = 0 can then extrapolate)
 R_FF = 3  # modes whose forcing is a feature (as ff_emc's canceller; mode 3 lies above 1 ms Nyquist)
 PREVIEWS = (0, 10)  # MODEL.md §7's headline previews, samples
-# The effort grid, a decade apart from the objective's default. Measured on the benchmark's
-# sets (`--evaluate`, default artefact): pooled v_rms over the nominal sets 1.6 V (P = 0)
-# and 1.7 V (P = 10) at 0.1, about the canceller's (3.1 V on the paper circle), down to
-# 0.031 / 0.028 V at 1e3 and 0.016 V at 1e4.
+# The effort grid, from the objective's default up (the budgets it spans: docs/benchmark.md).
 FF_EFFORTS = tuple(float(x) for x in np.logspace(-1.0, 4.0, 11))  # half a decade apart
 START_SCALES = (0.0, 0.1, 0.25, 0.5, 1.0)  # canceller scales tried as the start
 TAPS_UNIT = 0.2  # Θ = TAPS_UNIT / (H + P + 1) · θ (`FFEMCTuning.tap_unit`)

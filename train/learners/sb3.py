@@ -363,7 +363,10 @@ def _new_model(
 
 class _Linear:
     """Learning rate falling linearly to 0 over the run (SB3's progress_remaining 1 → 0;
-    a resumed run goes on from where it stopped). A class, so it pickles by reference."""
+    a resumed run goes on from where it stopped). SB3 saves it with cloudpickle: by
+    reference to this class, or by value where the class was defined in `__main__` (the
+    committed agents, trained when this code was the `train.rl` command). `load_policy`
+    replaces it (inference needs no schedule), so a policy loads under any module name."""
 
     def __init__(self, initial: float):
         self.initial = initial
@@ -755,7 +758,9 @@ def load_policy(run_dir: str | Path, which: str = "model") -> LoadedPolicy:
             raise FileNotFoundError(f"{str(required)!r} does not exist")
     config = json.loads(config_path.read_text())
     algo = _check_algo(config.get("algo"))
-    model = _algo_class(algo).load(str(path), device="cpu")
+    # No schedule for inference: the saved one may name a module of another install.
+    no_schedule = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0}
+    model = _algo_class(algo).load(str(path), device="cpu", custom_objects=no_schedule)
     stats = run_dir / ("best_vecnormalize.pkl" if which == "best_model" else "vecnormalize.pkl")
     normalizer = None
     if config.get("vecnormalize", {}).get("norm_obs"):
