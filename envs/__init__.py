@@ -1,13 +1,16 @@
 """Gymnasium environments on the flexjax plant.
 
-`import envs` registers
+`import envs` (in a checkout; `import flexjax.envs` where flexjax is installed from its
+wheel, which ships this package as `flexjax.envs`) registers
 
 - `flexjax/FlexPPM-v1`: three flexible links, all nine PZT sensor/actuator pairs;
 - `flexjax/FlexPPMLink1-v1`: link 1 only (its three pairs), as the paper's experiment;
 
-each with an `entry_point` (`envs.flex_ppm.FlexPPMEnv`), a `vector_entry_point`
-(`envs.vector.FlexPPMVectorEnv`) and `max_episode_steps` = the default episode (the
-paper circle at 1 ms: 1301 steps). `envs.make(id, **kwargs)` is `gymnasium.make` with
+each with an `entry_point` (`envs.flex_ppm:FlexPPMEnv`, or `flexjax.envs.flex_ppm:...`
+when installed: the ids name this package by the name it was imported under), a
+`vector_entry_point` (`envs.vector:FlexPPMVectorEnv`) and `max_episode_steps` = the
+default episode (the paper circle at 1 ms: 1301 steps). Modules of this package import
+each other relatively, so that it works under either name. `envs.make(id, **kwargs)` is `gymnasium.make` with
 `max_episode_steps` set to the episode length of `kwargs`. The functional JAX API is
 `envs.functional`; policies are in `envs.policies`; the SB3 adapter is `envs.sb3`.
 """
@@ -30,8 +33,8 @@ def _register() -> None:
             continue
         gymnasium.register(
             id=env_id,
-            entry_point="envs.flex_ppm:FlexPPMEnv",
-            vector_entry_point="envs.vector:FlexPPMVectorEnv",
+            entry_point=f"{__name__}.flex_ppm:FlexPPMEnv",
+            vector_entry_point=f"{__name__}.vector:FlexPPMVectorEnv",
             max_episode_steps=DEFAULT_EPISODE_STEPS,
             kwargs={"links": links},
         )
@@ -39,7 +42,7 @@ def _register() -> None:
 
 def episode_steps(env_id: str = "flexjax/FlexPPM-v1", **kwargs: Any) -> int:
     """Env steps of one episode of `env_id` configured by `kwargs`."""
-    from envs.functional import EnvConfig
+    from .functional import EnvConfig
 
     spec_kwargs = dict(gymnasium.spec(env_id).kwargs)
     spec_kwargs.update(kwargs)

@@ -83,8 +83,6 @@ def vector_steps_per_s(num_envs: int, window: int, rounds: int) -> float:
     """`_vector_steps_per_s` of a fresh `make_vec` of `num_envs` environments."""
     import gymnasium
 
-    import envs  # noqa: F401  (registers the ids)
-
     venv = gymnasium.make_vec(
         "flexjax/FlexPPM-v1", num_envs=num_envs, vectorization_mode="vector_entry_point"
     )
@@ -102,7 +100,7 @@ def _vector_in_process(num_envs: int, window: int, rounds: int) -> float:
 
     code = (
         f"import jax; jax.config.update('jax_enable_x64', {bool(jax.config.jax_enable_x64)})\n"
-        "from envs.bench import vector_steps_per_s\n"
+        f"from {__package__}.bench import vector_steps_per_s\n"
         f"print(vector_steps_per_s({num_envs}, {window}, {rounds}))"
     )
     return float(fresh_python(code, "vector env benchmark process"))
@@ -112,8 +110,6 @@ def bench_keys(quick: bool = False) -> dict:
     """The benchmark keys (see the module docstring)."""
     import gymnasium
     import jax.numpy as jnp
-
-    import envs  # noqa: F401  (registers the ids)
 
     window, rounds = (100, 6) if quick else (300, 30)
     env = gymnasium.make("flexjax/FlexPPM-v1")

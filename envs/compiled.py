@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from envs import functional as F
+from . import functional as F
 
 __all__ = ["Compiled", "HostLayout", "compiled"]
 

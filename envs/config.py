@@ -12,7 +12,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.types import MAX_PREVIEW, EnvParams, ScenarioPool
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.drive import node_forcing, rigid_drive, sample_motion
 from flexjax.geometry import HOME_POSE
@@ -28,6 +27,8 @@ from flexjax.trajectories import (
     TrajectoryMix,
     sample_trajectories,
 )
+
+from .types import MAX_PREVIEW, EnvParams, ScenarioPool
 
 __all__ = ["RANDOMIZABLE", "SCENARIOS", "EnvConfig", "build_pool", "select_links"]
 

@@ -42,11 +42,12 @@ import jax
 import numpy as np
 from gymnasium import spaces
 
-from envs import functional as F
-from envs.compiled import compiled
-from envs.render import DEFAULT_EXAGGERATION, LinkShapes, draw
 from flexjax.drive import sample_motion
 from flexjax.metrics import DIVERGENCE_DEFLECTION_M
+
+from . import functional as F
+from .compiled import compiled
+from .render import DEFAULT_EXAGGERATION, LinkShapes, draw
 
 __all__ = ["FlexPPMEnv", "jax_key", "termination_reason"]
 

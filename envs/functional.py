@@ -27,8 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from envs.config import RANDOMIZABLE, SCENARIOS, EnvConfig, build_pool, select_links
-from envs.types import (
+from flexjax.control.open_loop import constant_voltage
+from flexjax.loop import LoopState, control_step, measure, white_noise
+from flexjax.metrics import DIVERGENCE_DEFLECTION_M
+from flexjax.plant import Plant, PlantState, patch_deflection
+
+from .config import RANDOMIZABLE, SCENARIOS, EnvConfig, build_pool, select_links
+from .types import (
     ACCEL_SCALE,
     MAX_PREVIEW,
     OBS_BOUND,
@@ -39,10 +44,6 @@ from envs.types import (
     ScenarioPool,
     observation_layout,
 )
-from flexjax.control.open_loop import constant_voltage
-from flexjax.loop import LoopState, control_step, measure, white_noise
-from flexjax.metrics import DIVERGENCE_DEFLECTION_M
-from flexjax.plant import Plant, PlantState, patch_deflection
 
 __all__ = [
     "ACCEL_SCALE",

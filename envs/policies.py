@@ -29,7 +29,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from envs import functional as F
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.control.emc import imsc_gains
@@ -41,6 +40,8 @@ from flexjax.presets import (
     paper_experiment_emc,
     paper_simulation_emc,
 )
+
+from . import functional as F
 
 __all__ = [
     "POLICIES",

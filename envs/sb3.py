@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from envs.vector import FlexPPMVectorEnv
+from .vector import FlexPPMVectorEnv
 
 __all__ = ["FlexPPMSB3VecEnv"]
 
@@ -34,8 +34,6 @@ class FlexPPMSB3VecEnv(VecEnv):
     registered kwargs of `env_id` first, then yours)."""
 
     def __init__(self, num_envs: int = 8, env_id: str = "flexjax/FlexPPM-v1", **kwargs: Any):
-        import envs  # noqa: F401  (registers the ids)
-
         spec_kwargs = dict(gymnasium.spec(env_id).kwargs)
         spec_kwargs.update(kwargs)
         self.venv = FlexPPMVectorEnv(

@@ -35,9 +35,9 @@ from gymnasium import logger, spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from envs import functional as F
-from envs.compiled import SCALAR_INFO, compiled
-from envs.flex_ppm import FlexPPMEnv, jax_key, termination_reason
+from . import functional as F
+from .compiled import SCALAR_INFO, compiled
+from .flex_ppm import FlexPPMEnv, jax_key, termination_reason
 
 __all__ = ["FlexPPMVectorEnv"]
 
