@@ -94,7 +94,7 @@ def _load(spec: str) -> Callable[[Suite], Classical | Policy | ActFn]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m train.score",
+        prog=f"python -m {__package__}.score",  # flexjax.train.score where installed
         description="Score a controller on the frozen benchmark test set.",
         epilog="--policy module:name accepts: a Classical or Policy object; a callable "
         "act(obs) -> (B, 9) actions; a factory with no required argument, or with one "

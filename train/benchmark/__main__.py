@@ -59,6 +59,8 @@ from .candidates import (
 from .plots import _plots, _save_figure
 from .report import _fmt, csv_text, markdown_table, report_text, summaries
 
+# This command: train.benchmark in a checkout, flexjax.train.benchmark where installed.
+COMMAND = f"python -m {__package__}"
 DEFAULT_OUT = "results/benchmark"
 DEFAULT_AGENTS = "agents"
 
@@ -80,7 +82,7 @@ def _json_ready(value: Any) -> Any:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m train.benchmark", description=__doc__.split("\n")[0]
+        prog=COMMAND, description=__doc__.split("\n")[0]
     )
     p.add_argument("--out", default=DEFAULT_OUT, help="output folder (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="CI profile: small sets, quick tuning")
@@ -235,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         f"controlled modes, sensor noise σ = {config.sensor_noise:g} V, float64, test seed "
         f"{config.seed}. Clipped rows (`*_clipped`, a clip, not an equal budget): voltage clipped, member by member, to "
         f"paper EMC's peak voltage on that member. Command: "
-        f"`{' '.join(['python -m train.benchmark', *(argv if argv is not None else sys.argv[1:])])}`."
+        f"`{' '.join([COMMAND, *(argv if argv is not None else sys.argv[1:])])}`."
     )
     write_text(out / "table.md", header + "\n\n" + markdown_table(table, privileged) + "\n")
     write_text(out / "table.csv", csv_text(table, privileged))
@@ -277,8 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         report += "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in plots) + "\n"
     write_text(out / "report.md", report)
     results = {
-        "command": "python -m train.benchmark "
-        + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": " ".join([COMMAND, *(argv if argv is not None else sys.argv[1:])]),
         "harness": dataclasses.asdict(config) | {"weights": dataclasses.asdict(config.weights)},
         "member_ids": evaluation.member_ids,
         "table": table,

@@ -7,11 +7,11 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from envs.functional import EnvConfig
 from flexjax.control import no_control
 from flexjax.presets import SIMULATION_WEIGHTING
 from flexjax.trajectories import check_disjoint, trajectory_hash
 
+from ..environments import functional as F
 from ..harness import Classical, Policy
 from ..harness.designs import lambda_family
 from ..learners.emc import PROFILES, TUNING_SEED, split_trajectories
@@ -87,7 +87,7 @@ def check_test_members_unseen(
             config = meta["config"]
             for key in ("env_kwargs", "eval_env_kwargs"):
                 if config.get(key):
-                    seen += EnvConfig(**config[key]).trajectories()
+                    seen += F.EnvConfig(**config[key]).trajectories()
     test = [t for s in suite.sets for t in s.trajectories]
     hashes = check_disjoint({"test": test, "training": seen})
     return {name: len(set(values)) for name, values in hashes.items()}

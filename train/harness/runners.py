@@ -12,14 +12,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import functional as F
-from envs.functional import EnvConfig, episode_key
 from flexjax.constants import ModelConstants
 from flexjax.loop import Sample, SensorNoise
 from flexjax.objective import voltage_rate
 from flexjax.randomize import draw_axes
 from flexjax.rollout import rollout_batch
 
+from ..environments import functional as F
 from .suite import MemberSet, Records, Suite
 
 # Voltage limit of a candidate: none, one value (V), or per set name the members' (B,) values.
@@ -107,7 +106,7 @@ def _voltage_costs(weights, v_saturation, v_cmd, v_act, period):
 def noise_keys(s: MemberSet) -> jax.Array:
     """The members' sensor-noise keys: those of the episodes their reset keys start."""
 
-    return jax.vmap(episode_key)(s.reset_keys)
+    return jax.vmap(F.episode_key)(s.reset_keys)
 
 
 def _member_axes(constants: ModelConstants) -> ModelConstants:
@@ -218,7 +217,7 @@ def _env_params(suite: Suite, s: MemberSet, env_kwargs: Mapping[str, Any]):
     if links != (0, 1, 2):
         raise ValueError(f"the harness scores three-link policies, got links={links!r}")
     own = {k: v for k, v in env_kwargs.items() if k not in _SUITE_ENV_KEYS}
-    config = EnvConfig(
+    config = F.EnvConfig(
         **own,
         scenario=s.trajectories,
         dt=suite.config.dt,

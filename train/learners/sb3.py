@@ -46,10 +46,15 @@ from typing import Any
 import jax
 import numpy as np
 
-from envs.sb3 import FlexPPMSB3VecEnv
 from flexjax import __version__ as flexjax_version
 
+from ..environments import IN_FLEXJAX
 from ..files import atomic_write
+
+if IN_FLEXJAX:  # the SB3 adapter by the environments' name in this install (environments.py)
+    from flexjax.envs.sb3 import FlexPPMSB3VecEnv
+else:
+    from envs.sb3 import FlexPPMSB3VecEnv
 
 ENV_ID = "flexjax/FlexPPM-v1"
 ALGOS = ("ppo", "sac", "td3")

@@ -11,8 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import flexjax as fj
-from envs import functional as F
-from envs.bench import bench_keys as env_keys
 from flexjax.bench import best_time, compiled_memory_mb, fresh_python
 from flexjax.bench import run as plant_keys
 from flexjax.control import no_control
@@ -23,6 +21,8 @@ from flexjax.randomize import draw_many
 from flexjax.rollout import record_cost
 from flexjax.tuning import EMCTuning, RobustBatch, make_loss
 
+from ..environments import bench as env_bench
+from ..environments import functional as F
 from .emc import PROFILES
 
 # --------------------------------------------------------------------------- benchmark
@@ -121,7 +121,7 @@ def _peak_rss_subprocess(horizon_s: float, batch: int, checkpoint_every) -> floa
     x64 = bool(jax.config.jax_enable_x64)
     code = (
         f"import jax, resource; jax.config.update('jax_enable_x64', {x64})\n"
-        "from train.tune import _bench_problem\n"
+        f"from {__name__} import _bench_problem\n"
         "from flexjax.tuning import EMCTuning, make_loss\n"
         f"robust, gains = _bench_problem({horizon_s!r}, {batch!r})\n"
         "p = EMCTuning(); x = p.init(gains)\n"
@@ -265,7 +265,7 @@ def run(quick: bool = False) -> dict:
     print("tuning keys ...", file=sys.stderr, flush=True)
     report.update(bench_keys(quick=quick))
     print("environment keys ...", file=sys.stderr, flush=True)
-    report.update(env_keys(quick=quick))
+    report.update(env_bench.bench_keys(quick=quick))
     report.update(functional_env_keys(quick=quick))
     print("learner keys ...", file=sys.stderr, flush=True)
     report.update(apg_keys(quick=quick))
