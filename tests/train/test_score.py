@@ -5,6 +5,7 @@ candidates are refused by name, and the CLI prints valid JSON."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from train.benchmark.score import QUICK, score
 from train.score import main
 
 SETS = ("paper_circle", "random_smooth", "point_to_point", "perturbed")
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def zeros(obs: np.ndarray) -> np.ndarray:
@@ -115,9 +117,10 @@ def test_bad_candidates_are_refused_by_name(capsys):
         assert message in capsys.readouterr().err
     assert main(["--policy", f"{__name__}:short", "--quick"]) == 2
     assert "shape (1, 3), expected (1, 9)" in capsys.readouterr().err
-    # the real entry point: a bad name fails before the suite is built
+    # the real entry point: a bad name fails before the suite is built (run from the
+    # checkout's top, where `train` is importable: the installed name is flexjax.train)
     out = subprocess.run([sys.executable, "-m", "train.score", "--policy", "nope_xyz:act"],
-                         capture_output=True, text=True, timeout=120)  # fmt: skip
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert out.returncode == 2 and "cannot import module 'nope_xyz'" in out.stderr
 
 
