@@ -59,11 +59,16 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecMonitor, VecNormalize, sync_envs_normalization
 
-from envs.sb3 import FlexPPMSB3VecEnv
 from flexjax import __version__ as flexjax_version
 
+from ..environments import IN_FLEXJAX
 from ..files import atomic_write
 from ..harness import profiles
+
+if IN_FLEXJAX:  # the SB3 adapter by the environments' name in this install (environments.py)
+    from flexjax.envs.sb3 import FlexPPMSB3VecEnv
+else:
+    from envs.sb3 import FlexPPMSB3VecEnv
 
 ENV_ID = "flexjax/FlexPPM-v1"
 ALGOS = ("ppo", "sac", "td3")
