@@ -45,8 +45,8 @@ from gymnasium import spaces
 from envs import functional as F
 from envs.compiled import compiled
 from envs.render import DEFAULT_EXAGGERATION, LinkShapes, draw
+from flexjax.divergence import DEFLECTION, NON_FINITE
 from flexjax.drive import sample_motion
-from flexjax.metrics import DIVERGENCE_DEFLECTION_M
 
 __all__ = ["FlexPPMEnv", "jax_key", "termination_reason"]
 
@@ -57,13 +57,12 @@ def jax_key(seed: int) -> jax.Array:
 
 
 def termination_reason(code: int, w_max: float, t: float) -> str:
-    """The text of `info["termination_reason"]` for a divergence code (`F.DIVERGENCE_CODES`)."""
+    """The text of `info["termination_reason"]` for a divergence code (`F.DIVERGENCE_CODES`):
+    "diverged at t=… s: " and the reason of `flexjax.divergence`, with the deflection
+    w_max (m) in mm after a deflection's."""
     if code == 1:
-        return f"diverged at t={t:.6g} s: non-finite state"
-    return (
-        f"diverged at t={t:.6g} s: patch deflection {w_max * 1e3:.3g} mm exceeds "
-        f"{DIVERGENCE_DEFLECTION_M * 1e3:g} mm"
-    )
+        return f"diverged at t={t:.6g} s: {NON_FINITE}"
+    return f"diverged at t={t:.6g} s: {DEFLECTION} ({w_max * 1e3:.3g} mm)"
 
 
 class FlexPPMEnv(gym.Env):

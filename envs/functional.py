@@ -40,8 +40,8 @@ from envs.types import (
     observation_layout,
 )
 from flexjax.control.open_loop import constant_voltage
+from flexjax.divergence import DIVERGENCE_CODES, DIVERGENCE_DEFLECTION_M, sample_divergence
 from flexjax.loop import LoopState, control_step, measure, white_noise
-from flexjax.metrics import DIVERGENCE_DEFLECTION_M
 from flexjax.plant import Plant, PlantState, patch_deflection
 
 __all__ = [
@@ -71,7 +71,6 @@ __all__ = [
     "step",
 ]
 
-DIVERGENCE_CODES = {0: "", 1: "non-finite state", 2: "patch deflection above 5 mm"}
 # info of every step, in this order (see `step`).
 INFO_KEYS = (
     "t",
@@ -153,13 +152,10 @@ def _sensors(params: EnvParams, plant: Plant, state: PlantState, key: Array) -> 
 
 
 def divergence(plant: Plant, state: PlantState) -> tuple[Array, Array]:
-    """MODEL.md §7's divergence at a sample: the largest patch deflection |w| (m; inf where
+    """MODEL.md §7's divergence at a sample (`flexjax.divergence.sample_divergence` of the
+    patch deflections and q, q̇): the largest patch deflection |w| (m; inf where
     non-finite) and the code of `DIVERGENCE_CODES` (int32)."""
-    w = patch_deflection(plant.constants, state.q)  # (L, m)
-    finite = jnp.all(jnp.isfinite(state.q)) & jnp.all(jnp.isfinite(state.q_dot))
-    w_max = jnp.max(jnp.abs(jnp.where(jnp.isfinite(w), w, jnp.inf)))
-    code = jnp.where(~finite, 1, jnp.where(w_max > DIVERGENCE_DEFLECTION_M, 2, 0))
-    return w_max, code.astype(jnp.int32)
+    return sample_divergence(patch_deflection(plant.constants, state.q), state.q, state.q_dot)
 
 
 def cost_cap(params: EnvParams) -> float:

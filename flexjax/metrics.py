@@ -55,17 +55,11 @@ that MODEL.md leaves open, chosen here:
   `settling_s.median` and `settling_s.settled` (the fraction of runs that settle).
 - `bound_fraction` (1 − score) / (1 − score_bound) needs the bound at the run's budget
   (`flexjax.bound`); `bound_fraction` here is the formula, with 0 for zero voltage.
-- Divergence (`divergence`): a run is diverged (every metric None, `diverged` True,
-  `diverged_at_s` its time) when a state is non-finite or a patch-centre deflection
-  exceeds 5 mm (`find_divergence`: the first such sample), or, given `v_saturation`,
-  when it is a saturated limit cycle (`find_limit_cycle`): some patch holds
-  |V_a| ≥ V_sat (1 − 1e−12) on more than 10 % of the residual samples (any one patch
-  suffices: a single actuator pinned at the rail is the symptom; the time is that of the
-  sample at which its count first exceeds 10 % of the residual samples). The earlier of
-  the two is reported, with `diverged_reason` (one of `DIVERGENCE_REASONS`) when
-  `v_saturation` is given. V_sat is the amplifier limit: a candidate clipped to a lower
-  comparison limit is not a limit cycle when it sits there. No metric is ever NaN:
-  inputs that would give one raise.
+- Divergence (`flexjax.divergence`, the one definition): a run is diverged (every metric
+  None, `diverged` True, `diverged_at_s` its time) at its first non-finite or
+  over-5-mm sample, or, given `v_saturation`, when it is a saturated limit cycle; the
+  earlier of the two is reported, with `diverged_reason` (one of `DIVERGENCE_REASONS`)
+  when `v_saturation` is given. No metric is ever NaN: inputs that would give one raise.
 """
 
 from __future__ import annotations
@@ -76,6 +70,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from flexjax.divergence import (
+    DIVERGENCE_DEFLECTION_M,
+    DIVERGENCE_REASONS,
+    LIMIT_CYCLE_FRACTION,
+    SATURATION_TOLERANCE,
+    STATUS_KEYS,
+    divergence,
+    find_divergence,
+    find_limit_cycle,
+)
 
 __all__ = [
     "BOOTSTRAP_RESAMPLES",
@@ -113,18 +118,6 @@ __all__ = [
     "trace_metrics",
 ]
 
-# 5 mm at a patch centre: ~35× the largest uncontrolled patch deflection of the paper
-# circle (0.14 mm), far outside the linear small-deflection model (MODEL.md §7).
-DIVERGENCE_DEFLECTION_M = 5e-3
-# A saturated limit cycle: some patch at |V_a| ≥ V_sat (1 − tolerance) on more than this
-# fraction of the residual samples (MODEL.md §7).
-LIMIT_CYCLE_FRACTION = 0.10
-SATURATION_TOLERANCE = 1e-12
-DIVERGENCE_REASONS = (
-    "non-finite state",
-    "deflection above 5 mm at a patch centre",
-    "saturated limit cycle",
-)
 SETTLING_FRACTION = 0.05  # of the uncontrolled residual peak (MODEL.md §7)
 SPECTRAL_BAND = 0.10  # relative half-width of the band searched around f_j
 CONFIDENCE = 0.95  # of the bootstrap interval of a set's mean score
@@ -154,82 +147,6 @@ TABLE_KEYS = ("loss", *METRIC_KEYS)
 # Keys of a member's uncontrolled run only (train.harness adds them to "none"'s runs).
 NO_CONTROL_KEYS = ("qs_share",)
 _REDUCTION_KEYS = ("reduction_mode1_pct", "reduction_mode2_pct")
-_STATUS_KEYS = ("diverged", "diverged_at_s", "diverged_reason")
-
-
-def find_divergence(t: np.ndarray, w_patch: np.ndarray, *states: np.ndarray) -> float | None:
-    """Time of the first sample whose state is non-finite or whose patch deflection
-    exceeds `DIVERGENCE_DEFLECTION_M`, or None. Arrays have the sample axis first."""
-    found = _blow_up(t, w_patch, states)
-    return None if found is None else found[0]
-
-
-def _blow_up(t: np.ndarray, w_patch: np.ndarray, states) -> tuple[float, str] | None:
-    w = np.asarray(w_patch)
-    n = w.shape[0]
-    finite = np.isfinite(w.reshape(n, -1)).all(axis=1)
-    for s in states:
-        finite &= np.isfinite(np.asarray(s).reshape(n, -1)).all(axis=1)
-    large = np.abs(np.nan_to_num(w, nan=0.0)).reshape(n, -1).max(axis=1) > DIVERGENCE_DEFLECTION_M
-    hits = np.flatnonzero(~finite | large)
-    if not hits.size:
-        return None
-    first = hits[0]
-    reason = DIVERGENCE_REASONS[0] if not finite[first] else DIVERGENCE_REASONS[1]
-    return float(np.asarray(t)[first]), reason
-
-
-def find_limit_cycle(
-    t: np.ndarray, v_act: np.ndarray, v_saturation: float, motion_end_s: float
-) -> float | None:
-    """Time at which the run becomes a saturated limit cycle, or None: the residual
-    sample (t ≥ `motion_end_s`) at which the count of residual samples with |V_a| ≥
-    V_sat (1 − `SATURATION_TOLERANCE`) on one patch first exceeds `LIMIT_CYCLE_FRACTION`
-    of the residual samples (the earliest over the patches). `v_act` (N, 3, m) or any
-    (N, ...) array, `v_saturation` the amplifier limit (V)."""
-    t = np.asarray(t, dtype=float)
-    v = np.asarray(v_act, dtype=float)
-    if not (np.isfinite(v_saturation) and v_saturation > 0):
-        raise ValueError(f"v_saturation must be finite and > 0, got {v_saturation!r}")
-    residual = t >= motion_end_s
-    n_residual = int(residual.sum())
-    if not n_residual:
-        return None
-    with np.errstate(invalid="ignore"):
-        pinned = np.abs(v[residual].reshape(n_residual, -1)) >= v_saturation * (
-            1 - SATURATION_TOLERANCE
-        )
-    count = np.cumsum(pinned, axis=0)  # (n_residual, patches)
-    over = count > LIMIT_CYCLE_FRACTION * n_residual
-    if not over.any():
-        return None
-    first = int(np.flatnonzero(over.any(axis=1))[0])
-    return float(t[residual][first])
-
-
-def divergence(
-    t: np.ndarray,
-    w_patch: np.ndarray,
-    *states: np.ndarray,
-    v_act: np.ndarray | None = None,
-    v_saturation: float | None = None,
-    motion_end_s: float | None = None,
-) -> tuple[float, str] | None:
-    """(time, reason) of a diverged run, or None (module docstring): the first
-    non-finite or over-5-mm sample (`find_divergence`), and, with `v_act`,
-    `v_saturation` and `motion_end_s`, a saturated limit cycle (`find_limit_cycle`); the
-    earlier of the two (the first on a tie). `states` (and `v_act`) are checked for
-    non-finite values."""
-    if v_act is not None:
-        states = (*states, v_act)
-    found = _blow_up(t, w_patch, states)
-    if v_saturation is not None:
-        if v_act is None or motion_end_s is None:
-            raise ValueError("the limit-cycle check needs v_act and motion_end_s")
-        at = find_limit_cycle(t, v_act, v_saturation, motion_end_s)
-        if at is not None and (found is None or at < found[0]):
-            found = (at, DIVERGENCE_REASONS[2])
-    return found
 
 
 def link_key(key: str, link: int) -> str:
@@ -655,7 +572,7 @@ def rollout_metrics(
     bad = [k for k, v in out.items() if isinstance(v, float) and math.isnan(v)]
     if bad:
         raise ValueError(f"metrics {bad} are NaN; check the inputs and the reference")
-    assert tuple(k for k in out if k not in _STATUS_KEYS) == keys
+    assert tuple(k for k in out if k not in STATUS_KEYS) == keys
     return out
 
 
@@ -767,7 +684,7 @@ def summarize(
     ok = [r for r in runs if not r.get("diverged", False)]
     keys: dict[str, None] = {}
     for r in runs:
-        keys.update(dict.fromkeys(k for k in r if k not in _STATUS_KEYS))
+        keys.update(dict.fromkeys(k for k in r if k not in STATUS_KEYS))
     out: dict[str, Any] = {"n_runs": len(runs), "n_diverged": len(runs) - len(ok)}
     extra: dict[str, Any] = {}
     for key in keys:

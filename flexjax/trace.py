@@ -12,8 +12,8 @@ import jax
 import numpy as np
 
 from flexjax.constants import ModelConstants
+from flexjax.divergence import find_divergence
 from flexjax.drive import SampledMotion
-from flexjax.metrics import find_divergence
 from flexjax.plant import patch_deflection, sensor_voltages
 from flexjax.rollout import RolloutResult, TraceStep
 
