@@ -35,11 +35,9 @@ that MODEL.md leaves open, chosen here:
   uncontrolled run): sqrt(Σ w_qs²) / sqrt(Σ w²) over the motion samples and the three
   links (per link on `.linkN`), w_qs = Σ_j Y_j q_qs,j with q_qs = f / ω²
   (`flexjax.drive.quasi_static`).
-- Spectra: periodic Hann window on the mean-removed signal, amplitude-corrected so that
-  a tone of amplitude A on a whole number of periods peaks at exactly A
-  (`amplitude_spectrum`). A reduction is 100 (1 − A_controlled / A_uncontrolled), A the
-  peak within ±10 % of f_j of q̂_ij over the whole run; None without q̂ (or without
-  mode j in q̂ or in the reference).
+- Spectra (`flexjax.spectra`): amplitude-corrected Hann spectra. A reduction is
+  100 (1 − A_controlled / A_uncontrolled), A the peak within ±10 % of f_j of q̂_ij over
+  the whole run; None without q̂ (or without mode j in q̂ or in the reference).
 - `v_act` row n is held from t_n to t_{n+1} (in a trace the last row repeats and holds
   for no time): ∫V² dt = Σ_{n<N−1} V_n² (t_{n+1} − t_n) exactly, and `v_rms` is the
   square root of its time mean. Records of whole control periods (the harness's,
@@ -49,17 +47,16 @@ that MODEL.md leaves open, chosen here:
   links; reductions mean over the controlled links; v_peak, v_rms over all 9 patches;
   control_energy, vib_energy summed. Per-link values carry `.link1` … `.link3` (not the
   losses and the score: the kernel's cost is one number per period).
-- Over members (`summarize`): mean and population std of every key over the runs that
-  did not diverge; for `score` also a 95 % percentile-bootstrap interval of the mean
-  (`bootstrap_interval`, seeded); `v_rms.pooled`, the set's budget (`pooled_v_rms`);
-  `settling_s.median` and `settling_s.settled` (the fraction of runs that settle).
-- `bound_fraction` (1 − score) / (1 − score_bound) needs the bound at the run's budget
-  (`flexjax.bound`); `bound_fraction` here is the formula, with 0 for zero voltage.
+- Over members (`summarize`), the pooled budget and `bound_fraction`'s formula:
+  `flexjax.statistics`.
 - Divergence (`flexjax.divergence`, the one definition): a run is diverged (every metric
   None, `diverged` True, `diverged_at_s` its time) at its first non-finite or
   over-5-mm sample, or, given `v_saturation`, when it is a saturated limit cycle; the
   earlier of the two is reported, with `diverged_reason` (one of `DIVERGENCE_REASONS`)
   when `v_saturation` is given. No metric is ever NaN: inputs that would give one raise.
+
+The names of `flexjax.divergence`, `flexjax.spectra` and `flexjax.statistics` that this
+module exported before they moved there are still importable from here (`__all__`).
 """
 
 from __future__ import annotations
@@ -80,6 +77,15 @@ from flexjax.divergence import (
     divergence,
     find_divergence,
     find_limit_cycle,
+)
+from flexjax.spectra import SPECTRAL_BAND, amplitude_spectrum, peak_amplitude
+from flexjax.statistics import (
+    BOOTSTRAP_RESAMPLES,
+    CONFIDENCE,
+    bootstrap_interval,
+    bound_fraction,
+    pooled_v_rms,
+    summarize,
 )
 
 __all__ = [
@@ -119,9 +125,6 @@ __all__ = [
 ]
 
 SETTLING_FRACTION = 0.05  # of the uncontrolled residual peak (MODEL.md §7)
-SPECTRAL_BAND = 0.10  # relative half-width of the band searched around f_j
-CONFIDENCE = 0.95  # of the bootstrap interval of a set's mean score
-BOOTSTRAP_RESAMPLES = 10_000
 
 N_LINKS = 3
 N_REDUCED_MODES = 2  # reduction_mode1_pct, reduction_mode2_pct
@@ -249,107 +252,6 @@ def quasi_static_share(
     for i in range(N_LINKS):
         out[link_key("qs_share", i)] = float(np.sqrt(static[i] / dynamic[i]))
     return out
-
-
-def bound_fraction(score: float, score_bound: float, v_rms: float | None = None) -> float:
-    """(1 − score) / (1 − score_bound): the share of the bound's reduction that a run (or
-    a set) achieves, with `score_bound` the bound's score at the same budget (a run's own
-    v_rms; a set's pooled v_rms with its mean score, `pooled_v_rms`). A zero-voltage run
-    (`v_rms` == 0, where the bound's score is 1 too) has 0 by convention.
-
-    Raises ValueError when `score_bound` ≥ 1 at a non-zero budget (no headroom: the
-    fraction is undefined)."""
-    if v_rms is not None and float(v_rms) == 0.0:
-        return 0.0
-    headroom = 1.0 - float(score_bound)
-    if not headroom > 0:
-        raise ValueError(f"score_bound={score_bound!r} leaves no headroom at v_rms={v_rms!r} V")
-    return (1.0 - float(score)) / headroom
-
-
-def pooled_v_rms(v_rms: Sequence[float] | np.ndarray) -> float:
-    """The budget of a set (MODEL.md §7): the root of the mean of its members' squared
-    v_rms (V)."""
-    v = np.asarray(v_rms, dtype=float)
-    if v.ndim != 1 or not v.size or not (np.isfinite(v).all() and (v >= 0).all()):
-        raise ValueError(f"v_rms must be one or more finite values ≥ 0, got {v}")
-    return float(np.sqrt(np.mean(v**2)))
-
-
-def bootstrap_interval(
-    values: Sequence[float] | np.ndarray,
-    level: float = CONFIDENCE,
-    n_resamples: int = BOOTSTRAP_RESAMPLES,
-    seed: int = 0,
-) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of `values` (the members of a set):
-    `n_resamples` resamples of the members with replacement, drawn by
-    `numpy.random.default_rng(seed)` (the same seed gives the same interval), and the
-    (1 ∓ level)/2 quantiles of their means. One member gives [x, x]."""
-    x = np.asarray(values, dtype=float)
-    if x.ndim != 1 or not x.size or not np.isfinite(x).all():
-        raise ValueError(f"values must be one or more finite numbers, got {x}")
-    if not 0 < level < 1:
-        raise ValueError(f"level must lie in (0, 1), got {level!r}")
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(int(n_resamples), x.size))].mean(axis=1)
-    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(low), float(high)
-
-
-def amplitude_spectrum(
-    x: np.ndarray, dt: float, *, axis: int = 0, n_fft: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """One-sided amplitude spectrum of `x` sampled every `dt` s along `axis`.
-
-    The mean along `axis` is removed, a periodic Hann window w_n = ½ − ½ cos(2πn/N)
-    applied, and |X_k| scaled by 2/Σw (1/Σw at 0 Hz and Nyquist): a tone A sin(2πft + φ)
-    on a whole number of periods (not at 0 Hz or near Nyquist) peaks at exactly A.
-    `n_fft` ≥ N zero-pads. Returns (freqs in Hz (K,), amplitude with `axis` of length K,
-    in the units of `x`).
-    """
-    x = np.moveaxis(np.asarray(x, dtype=float), axis, 0)
-    n = x.shape[0]
-    n_fft = n if n_fft is None else int(n_fft)
-    if n < 2 or n_fft < n:
-        raise ValueError(f"need N ≥ 2 samples and n_fft ≥ N, got N={n}, n_fft={n_fft}")
-    if not dt > 0:
-        raise ValueError(f"dt must be positive, got {dt!r}")
-    window = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(n) / n)
-    window = window.reshape((n,) + (1,) * (x.ndim - 1))
-    spectrum = np.abs(np.fft.rfft((x - x.mean(axis=0)) * window, n=n_fft, axis=0))
-    scale = np.full(spectrum.shape[0], 2.0)
-    scale[0] = 1.0
-    if n_fft % 2 == 0:
-        scale[-1] = 1.0
-    amplitude = spectrum * (scale / window.sum()).reshape((-1,) + (1,) * (x.ndim - 1))
-    return np.fft.rfftfreq(n_fft, dt), np.moveaxis(amplitude, 0, axis)
-
-
-def peak_amplitude(
-    freqs: np.ndarray,
-    amp: np.ndarray,
-    f0: float | np.ndarray,
-    band: float = SPECTRAL_BAND,
-    *,
-    axis: int = 0,
-) -> np.ndarray | float:
-    """Largest `amp` over the frequencies within `band`·f0 of `f0` (Hz), along `axis`.
-
-    `f0` is a scalar or broadcasts against `amp` without `axis`. Raises ValueError when
-    the band holds no frequency bin (the run is too short for `f0`).
-    """
-    amp = np.moveaxis(np.asarray(amp, dtype=float), axis, 0)
-    f0 = np.asarray(f0, dtype=float)
-    f = np.asarray(freqs, dtype=float)
-    inside = np.abs(f.reshape((-1,) + (1,) * max(f0.ndim, amp.ndim - 1)) - f0) <= band * f0
-    if not inside.any(axis=0).all():
-        raise ValueError(
-            f"no frequency bin within ±{band:.0%} of f0={f0.tolist()} Hz "
-            f"(bins {f[0]} … {f[-1]} Hz, spacing {f[1] - f[0]} Hz): the run is too short"
-        )
-    peak = np.where(inside, amp, -np.inf).max(axis=0)
-    return float(peak) if peak.ndim == 0 else peak
 
 
 @dataclass(frozen=True)
@@ -665,52 +567,6 @@ def batch_metrics(
         )
         for k in range(b)
     ]
-
-
-def summarize(
-    runs: Sequence[Mapping[str, Any]], seed: int = 0, intervals: Sequence[str] = ("score",)
-) -> dict[str, Any]:
-    """Mean of each metric over the non-diverged runs, its spread as "KEY.std" (population
-    std, numpy's default), "n_runs" and "n_diverged".
-
-    A key with no numeric value among those runs gets None for both; a key with an `inf`
-    value (an unsettled run) gets mean and std `inf`. For each key of `intervals` with
-    finite values, "KEY.ci_low" and "KEY.ci_high": the 95 % bootstrap interval of the
-    mean (`bootstrap_interval` with `seed`). With "v_rms": "v_rms.pooled", the set's
-    budget (`pooled_v_rms`). With "settling_s": "settling_s.median" and
-    "settling_s.settled", the fraction of the runs whose settling time is finite.
-    """
-    runs = list(runs)
-    ok = [r for r in runs if not r.get("diverged", False)]
-    keys: dict[str, None] = {}
-    for r in runs:
-        keys.update(dict.fromkeys(k for k in r if k not in STATUS_KEYS))
-    out: dict[str, Any] = {"n_runs": len(runs), "n_diverged": len(runs) - len(ok)}
-    extra: dict[str, Any] = {}
-    for key in keys:
-        values = np.array([r[key] for r in ok if r.get(key) is not None], dtype=float)
-        if values.size == 0:
-            mean = std = None
-        elif not np.isfinite(values).all():
-            if np.isnan(values).any():
-                raise ValueError(f"metric {key!r} has NaN values")
-            mean = std = math.inf
-        else:
-            mean, std = float(values.mean()), float(values.std())
-        out[key] = mean
-        out[f"{key}.std"] = std
-        finite = values.size > 0 and bool(np.isfinite(values).all())
-        if key in intervals:
-            low, high = bootstrap_interval(values, seed=seed) if finite else (None, None)
-            extra[f"{key}.ci_low"], extra[f"{key}.ci_high"] = low, high
-        if key == "v_rms":
-            extra["v_rms.pooled"] = pooled_v_rms(values) if finite else None
-        if key == "settling_s":
-            extra["settling_s.median"] = float(np.median(values)) if values.size else None
-            settled = float(np.mean(np.isfinite(values))) if values.size else None
-            extra["settling_s.settled"] = settled
-    out.update(extra)
-    return out
 
 
 def _shapes(shapes: np.ndarray | None, probe_shapes: np.ndarray | None) -> np.ndarray:
