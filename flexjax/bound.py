@@ -35,20 +35,15 @@ loss_vib = Σ_l loss_l with, per link l and V_l ∈ R^{N_c m} (V_l[p m + k] = V[
 
 `quadratic` builds (H_l, g_l, c_l) exactly, from the project's own kernel:
 
-1. One control period of `control_step` (constant voltages, the member's forcing of
-   that period, the vibration-only weights) maps the sample state x_p = (q, q̇) of
-   link l (2r) and V_p (m) to x_{p+1} and to the period's cost C_p. It is run with the
-   other two links at rest and unforced (their cost is then exactly 0), so the cost
-   splits per link. The map is affine and C_p is quadratic in (x_p, V_p), so their
-   forward-mode derivatives (`jax.jacfwd`; the Hessian forward over forward) at the
-   uncontrolled trajectory x^f_p (a scan of the same map with V = 0 from q₀) are exact:
+1. The member's period maps (`flexjax.member_problem`): per link and control period p,
+   the exact affine map of `control_step` and its exact quadratic cost about the
+   uncontrolled trajectory x^f_p,
        x_{p+1} = x^f_{p+1} + Ā_p δx_p + B̄_p V_p,
        C_p = C^f_p + [gx_p; gv_p]ᵀ [δx_p; V_p] + ½ [δx_p; V_p]ᵀ [[Hxx, Hxv], [Hvx, Hvv]]_p [δx_p; V_p].
-   (Ā_p is the product of the period's k plant-step transitions. The trajectory enters
-   H only through β̇² in Ā_p, the explicit centrifugal term of `plant_step`, and
-   through the phase weights of the cost (the stop time): H barely depends on the
-   trajectory, but it is built exactly, per member, not shared. g and c carry the
-   rigid forcing and q₀.)
+   (The trajectory enters H only through β̇² in Ā_p and through the phase weights of
+   the cost: H barely depends on the trajectory, but it is built exactly, per member,
+   not shared. g and c carry the rigid forcing and q₀.) `MemberQP.n_values` and
+   `loss_vib_none` are the `MemberProblem`'s.
 2. With the response X_t = ∂x_t/∂V (2r × N_c m, causal: block p ≠ 0 only for t > p)
    and the backward recursions
        P_t = Hxx_t + Ā_tᵀ P_{t+1} Ā_t,   λ_t = gx_t + Ā_tᵀ λ_{t+1},   P_{N_c} = 0, λ_{N_c} = 0,
@@ -115,11 +110,11 @@ import numpy as np
 from jax import Array
 
 from flexjax.constants import ModelConstants
-from flexjax.control.open_loop import constant_voltage
 from flexjax.drive import Drive
-from flexjax.loop import LoopState, Measurement, control_step
+from flexjax.loop import Measurement
+from flexjax.member_problem import MemberProblem, member_problem, period_maps
 from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights
-from flexjax.plant import Plant, PlantState
+from flexjax.plant import PlantState
 from flexjax.rollout import record_cost, rollout
 
 __all__ = [
@@ -192,72 +187,16 @@ def _full_to_links(v: np.ndarray) -> np.ndarray:
     return v.swapaxes(-3, -2).reshape(v.shape[:-3] + (links, n_samples * m))
 
 
-@functools.partial(jax.jit, static_argnames=("weights",))
-def period_maps(
-    constants: ModelConstants, drive: Drive, q0: Array, v0: Array, weights: ObjectiveWeights
-) -> tuple[Array, Array, Array, Array]:
-    """Per link and period, the exact affine state map and quadratic cost of one control
-    period of `control_step` about the uncontrolled trajectory (module docstring, 1.), from
-    the state (q0, v0) (3, r) each; also the discrete model of `flexjax.control.lqg`.
-
-    Returns arrays with leading axes (N_c, 3): jac (2r, 2r + m), cost (), grad (2r + m),
-    hess (2r + m, 2r + m)."""
-    plant = Plant.of(constants)
-    dtype = constants.omega.dtype
-    r = constants.omega.shape[-1]
-    m = constants.actuator_matrix.shape[-2]
-    k = constants.substeps
-    n_samples = drive.dq.shape[0] // k
-    forcing = jax.tree.map(lambda x: x.reshape(n_samples, k, *x.shape[1:]), drive)
-    t0 = jnp.zeros((), dtype)
-
-    def period(link: int, z: Array, f: Drive) -> tuple[Array, Array]:
-        mask = (jnp.arange(N_LINKS) == link).astype(dtype)  # (3,)
-        x, volts = z[: 2 * r], z[2 * r :]
-        state = PlantState(q=mask[:, None] * x[:r], q_dot=mask[:, None] * x[r:])
-        f = f.replace(dq=f.dq * mask[None, :, None], dv=f.dv * mask[None, :, None])
-        loop = LoopState(plant=state, controller=None)
-        params = mask[:, None] * volts  # (3, m)
-        nxt, sample = control_step(plant, constant_voltage, params, loop, f, t0, None, weights)
-        return jnp.concatenate([nxt.plant.q[link], nxt.plant.q_dot[link]]), sample.cost
-
-    zeros_v = jnp.zeros((m,), dtype)
-    out = []
-    for link in range(N_LINKS):
-
-        def free(x, f, link=link):
-            x_next, _ = period(link, jnp.concatenate([x, zeros_v]), f)
-            return x_next, x
-
-        x0 = jnp.concatenate([q0[link], v0[link]])
-        _, xs = jax.lax.scan(free, x0, forcing)  # (N_c, 2r) the uncontrolled sample states
-
-        def linearise(x, f, link=link):
-            z = jnp.concatenate([x, zeros_v])
-            jac = jax.jacfwd(lambda z: period(link, z, f)[0])(z)
-            cost_of = lambda z: period(link, z, f)[1]  # noqa: E731
-            cost, grad = jax.value_and_grad(cost_of)(z)
-            # Forward over forward: with jaxlib 0.10.2 on CPU, `jax.hessian` (forward over
-            # reverse) of this function, vmapped over ≥ 32 periods and jitted, returns
-            # wrong (zero) rows in float32. `quadratic(check=True)` guards against any such
-            # miscompilation by a replay through the rollout.
-            return jac, cost, grad, jax.jacfwd(jax.jacfwd(cost_of))(z)
-
-        out.append(jax.vmap(linearise)(xs, forcing))
-    return tuple(jnp.stack(parts, axis=1) for parts in zip(*out, strict=True))
-
-
-def _assemble(jac, cost, grad, hess, r: int, m: int):
+def _assemble(problem: MemberProblem):
     """H (3, n, n), g (3, n), c (3,) from the period maps (module docstring, 2.)."""
-    jac, grad, hess = (np.asarray(a, np.float64) for a in (jac, grad, hess))
-    cost = np.asarray(cost, np.float64)
-    s = 2 * r
-    n_samples = jac.shape[0]
+    a_bar, b_bar = problem.a, problem.b  # (N_c, 3, s, s), (N_c, 3, s, m)
+    s = a_bar.shape[-1]
+    m = problem.n_patches
+    n_samples = problem.n_samples
     n = n_samples * m
-    a_bar, b_bar = jac[..., :s], jac[..., s:]  # (N_c, 3, s, s), (N_c, 3, s, m)
-    hess = 0.5 * (hess + np.swapaxes(hess, -1, -2))
+    hess = problem.hess
     hxx, hxv, hvv = hess[..., :s, :s], hess[..., :s, s:], hess[..., s:, s:]
-    gx, gv = grad[..., :s], grad[..., s:]
+    gx, gv = problem.grad[..., :s], problem.grad[..., s:]
     a_t = np.swapaxes(a_bar, -1, -2)
 
     p_next = np.zeros((N_LINKS, s, s))
@@ -288,7 +227,7 @@ def _assemble(jac, cost, grad, hess, r: int, m: int):
         upper = np.triu(hessian[link])
         hessian[link] = upper
         hessian[link] += np.triu(upper, 1).T
-    return hessian, gradient, cost.sum(axis=0)
+    return hessian, gradient, problem.cost.sum(axis=0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -319,22 +258,31 @@ class MemberQP:
     V_l ∈ R^{n}, n = N_c m, V_l[p m + k] = V[p, l, k] for the voltages V (N_c, 3, m).
     """
 
+    problem: MemberProblem  # the member's period maps, which H, g, c are assembled from
     hessian: np.ndarray  # (3, n, n) H_l, symmetric positive semi-definite
     gradient: np.ndarray  # (3, n) g_l
     constant: np.ndarray  # (3,) c_l = loss_l(0); Σ c_l = loss_vib of no control
-    n_samples: int  # N_c
-    n_patches: int  # m
     v_saturation: float  # V_sat of the member's constants, V
 
     @property
+    def n_samples(self) -> int:
+        """N_c."""
+        return self.problem.n_samples
+
+    @property
+    def n_patches(self) -> int:
+        """m."""
+        return self.problem.n_patches
+
+    @property
     def n_values(self) -> int:
-        """n = 3 m N_c: the number of voltage values; ΣV² = n v_rms²."""
-        return N_LINKS * self.n_patches * self.n_samples
+        """n = 3 m N_c: the number of voltage values; ΣV² = n v_rms² (`MemberProblem`)."""
+        return self.problem.n_values
 
     @property
     def loss_vib_none(self) -> float:
-        """loss_vib at V = 0 (no control)."""
-        return float(self.constant.sum())
+        """loss_vib at V = 0 (no control, `MemberProblem.loss_vib_none`)."""
+        return self.problem.loss_vib_none
 
     def to_links(self, voltages) -> np.ndarray:
         """(..., N_c, 3, m) → (..., 3, n)."""
@@ -617,29 +565,13 @@ def quadratic(
 
     Returns a `MemberQP` with H (3, n, n), g (3, n), c (3,), n = N_c m.
     """
-    k = constants.substeps
-    n_steps = drive.dq.shape[0]
-    if constants.omega.ndim != 2:
-        raise ValueError(
-            f"constants must be one plant (omega (3, r)), got omega {constants.omega.shape}"
-        )
-    if drive.dq.ndim != 3 or n_steps % k:
-        raise ValueError(
-            f"drive must be one member's, (N, 3, r) with N a multiple of {k}, got {drive.dq.shape}"
-        )
-    state = PlantState.zeros(constants) if initial_state is None else initial_state
-    r = constants.omega.shape[-1]
-    m = constants.actuator_matrix.shape[-2]
-    jac, cost, grad, hess = period_maps(
-        constants, drive, jnp.asarray(state.q), jnp.asarray(state.q_dot), weights.vibration_only()
-    )
-    hessian, gradient, constant = _assemble(jac, cost, grad, hess, r, m)
+    problem = member_problem(constants, drive, initial_state, weights)
+    hessian, gradient, constant = _assemble(problem)
     qp = MemberQP(
+        problem=problem,
         hessian=hessian,
         gradient=gradient,
         constant=constant,
-        n_samples=n_steps // k,
-        n_patches=m,
         v_saturation=float(constants.v_saturation),
     )
     if check:

@@ -12,11 +12,12 @@ For one member — its plant `constants`, its `drive` and its initial state x_0 
 per link l (the links are decoupled), with x_p (2r,) the link's sample state (q, q̇) of
 all r = r_sim simulated modes, V_p (m,) the voltages held over control period p < N_c,
 F_p one period of the kernel's `control_step` and C_p its vibration cost (the objective
-with `vibration_only()` weights, summed on the plant grid). `flexjax.bound.period_maps`
-gives, about the uncontrolled sample states x^f_p (the same map scanned with V = 0 from
-x_0), the exact affine map and the exact quadratic cost of every period (exact: the map
-is affine, the cost quadratic; the trajectory enters through β̇² in Ā_p and through the
-phase weights of the cost, the settling ramp included). In the deviation δx_p = x_p − x^f_p,
+with `vibration_only()` weights, summed on the plant grid). The member's period maps
+(`flexjax.member_problem`) give, about the uncontrolled sample states x^f_p (the same map
+scanned with V = 0 from x_0), the exact affine map and the exact quadratic cost of every
+period (exact: the map is affine, the cost quadratic; the trajectory enters through β̇²
+in Ā_p and through the phase weights of the cost, the settling ramp included). In the
+deviation δx_p = x_p − x^f_p,
 
     δx_{p+1} = Ā_p δx_p + B̄_p V_p,                      δx_0 = 0,
     C_p = C^f_p + gx_pᵀ δx_p + gv_pᵀ V_p
@@ -102,6 +103,7 @@ import numpy as np
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass
+from flexjax.bound import set_efforts
 from flexjax.constants import ModelConstants
 from flexjax.control.lqg import (
     DEFAULT_FORCE_NOISE,
@@ -114,8 +116,10 @@ from flexjax.control.modal import ModalGains, modal_feedback
 from flexjax.control.open_loop import no_control
 from flexjax.drive import Drive, SampledMotion, rigid_drive
 from flexjax.loop import Measurement
+from flexjax.member_problem import MemberProblem, member_problem
 from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights
 from flexjax.plant import PlantState
+from flexjax.rollout import rollout
 
 __all__ = [
     "HorizonGains",
@@ -140,43 +144,19 @@ N_LINKS = 3
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class HorizonProblem:
-    """The finite-horizon LQ problem of one member (module docstring), NumPy float64.
+class HorizonProblem(MemberProblem):
+    """The finite-horizon LQ problem of one member (module docstring), NumPy float64: the
+    member's period maps (`flexjax.member_problem.MemberProblem`: Ā_p, B̄_p, C^f_p, the
+    gradients and Hessians, `n_values`, `loss_vib_none`) and its uncontrolled sample
+    states.
 
     Leading axes (N_c, 3) (period, link); s = 2r (r = r_sim), m patches."""
 
-    a: np.ndarray  # (N_c, 3, s, s) Ā_p
-    b: np.ndarray  # (N_c, 3, s, m) B̄_p
-    cost: np.ndarray  # (N_c, 3) C^f_p, the uncontrolled period costs
-    grad: np.ndarray  # (N_c, 3, s + m) (gx_p, gv_p)
-    hess: np.ndarray  # (N_c, 3, s + m, s + m) symmetric
     x_free: np.ndarray  # (N_c + 1, 3, s) the uncontrolled sample states x^f_p (and the end)
-
-    @property
-    def n_samples(self) -> int:
-        """N_c."""
-        return self.a.shape[0]
-
-    @property
-    def n_patches(self) -> int:
-        """m."""
-        return self.b.shape[-1]
-
-    @property
-    def n_values(self) -> int:
-        """n = 3 m N_c: the number of voltage values; ΣV² = n v_rms²."""
-        return N_LINKS * self.n_patches * self.n_samples
-
-    @property
-    def loss_vib_none(self) -> float:
-        """loss_vib of no control: Σ_p C^f_p."""
-        return float(self.cost.sum())
 
     def effort(self, multiplier: float) -> float:
         """The member's effort at the set multiplier μ of the benchmark's set floor,
         e = μ loss_vib_none / n (`flexjax.bound.set_efforts`)."""
-        from flexjax.bound import set_efforts
-
         return float(set_efforts([multiplier], [self.loss_vib_none], self.n_values)[0, 0])
 
 
@@ -186,8 +166,6 @@ def _record_state(constants: ModelConstants, sample) -> tuple[Array, Array]:
 
 @functools.partial(jax.jit, static_argnames=("weights",))
 def _free_states(constants, drive, initial_state, weights):
-    from flexjax.rollout import rollout
-
     run = rollout(constants, drive, no_control, None, None, initial_state, _record_state,
                   weights=weights)  # fmt: skip
     q, q_dot = run.recorded
@@ -202,34 +180,15 @@ def horizon_problem(
     initial_state: PlantState | None = None,
     weights: ObjectiveWeights = DEFAULT_WEIGHTS,
 ) -> HorizonProblem:
-    """The member's finite-horizon LQ problem: `flexjax.bound.period_maps` along `drive`
-    (leaves (N_c · substeps, ...)) from `initial_state` (None: at rest), with
+    """The member's finite-horizon LQ problem: its period maps (`member_problem`) along
+    `drive` (leaves (N_c · substeps, ...)) from `initial_state` (None: at rest), with
     `weights.vibration_only()`, and the uncontrolled sample states by one rollout of no
     control (the same kernel)."""
-    from flexjax.bound import period_maps
-
-    if constants.omega.ndim != 2:
-        raise ValueError(
-            f"constants must be one plant (omega (3, r)), got omega {constants.omega.shape}"
-        )
-    k = constants.substeps
-    if drive.dq.ndim != 3 or drive.dq.shape[0] % k:
-        raise ValueError(
-            f"drive must be one member's, (N, 3, r) with N a multiple of {k}, got {drive.dq.shape}"
-        )
+    maps = member_problem(constants, drive, initial_state, weights)
     state = PlantState.zeros(constants) if initial_state is None else initial_state
-    vib = weights.vibration_only()
-    jac, cost, grad, hess = period_maps(
-        constants, drive, jnp.asarray(state.q), jnp.asarray(state.q_dot), vib
-    )
-    s = 2 * constants.r_sim
-    jac, grad, hess = (np.asarray(x, np.float64) for x in (jac, grad, hess))
-    hess = 0.5 * (hess + np.swapaxes(hess, -1, -2))
-    x_free = np.asarray(_free_states(constants, drive, state, vib), np.float64)
-    return HorizonProblem(
-        a=np.ascontiguousarray(jac[..., :s]), b=np.ascontiguousarray(jac[..., s:]),
-        cost=np.asarray(cost, np.float64), grad=grad, hess=hess, x_free=x_free,
-    )  # fmt: skip
+    x_free = np.asarray(_free_states(constants, drive, state, weights.vibration_only()), np.float64)
+    fields = {f.name: getattr(maps, f.name) for f in dataclasses.fields(maps)}
+    return HorizonProblem(**fields, x_free=x_free)
 
 
 # ---------------------------------------------------------------------------------------

@@ -12,8 +12,8 @@ are held over the period (zero-order hold), the rigid forcing is known from the 
     x_{n+1} = A x_n + B V_n + w_n,        y_n = C x_n + v_n,   v_n ~ N(0, σ² I_m),
 
 - A (2r, 2r), B (2r, m): ∂x_{n+1}/∂(x_n, V_n) of one `flexjax.loop.control_step` period
-  (k plant steps) at rest (β̇² = 0), from `flexjax.bound.period_maps` (forward-mode
-  derivatives of the kernel itself: exact, the map is affine);
+  (k plant steps) at rest (β̇² = 0), from `flexjax.member_problem.period_maps`
+  (forward-mode derivatives of the kernel itself: exact, the map is affine);
 - w_n (2r,): the response at t_{n+1}, from rest, to the rigid forcing of period n, i.e.
   Σ_{i<k} Φ^{k−1−i} (dq, dv)_{nk+i} with Φ the exact plant step and (dq, dv) the drive's
   increments (`flexjax.drive.rigid_drive` of the plan). The explicit centrifugal term
@@ -85,6 +85,7 @@ from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants
 from flexjax.drive import Drive, SampledMotion, rigid_drive, rigid_force
 from flexjax.loop import Measurement
+from flexjax.member_problem import period_maps
 from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights
 from flexjax.plant import oscillator_transition
 
@@ -141,15 +142,12 @@ def lqg_model(
     """The exact period model of the first `modes` modes (default r_sim) of the plant
     `constants` at rest (module docstring, "Model" and "Cost").
 
-    Calls `flexjax.bound.period_maps` on one period of a drive at rest whose every plant
+    Calls `flexjax.member_problem.period_maps` on one period of a drive at rest whose every plant
     step sits at the stop (since_stop = 0: the residual weight, no settling ramp)."""
     r_sim, k = constants.r_sim, constants.substeps
     r = r_sim if modes is None else modes
     if not 1 <= r <= r_sim:
         raise ValueError(f"modes={modes!r} must lie in 1 … r_sim={r_sim}")
-    # Imported here: flexjax.bound imports flexjax.control (a module-level import cycles).
-    from flexjax.bound import period_maps
-
     rest = Drive.at_rest(k, constants)
     rest = rest.replace(since_stop=jnp.zeros_like(rest.since_stop))
     zeros = jnp.zeros_like(constants.omega)
