@@ -4,7 +4,8 @@ The library never changes JAX's global configuration: enable float64 yourself wi
 `jax.config.update("jax_enable_x64", True)` for reference-quality runs.
 """
 
-from flexjax.bound import Front, MemberQP, SetFloor, bound_front, bound_set, set_efforts, set_floor
+from flexjax.bound.qp import Front, MemberQP
+from flexjax.bound.sweep import SetFloor, bound_front, bound_set, set_efforts, set_floor
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.drive import Drive, SampledMotion, rigid_drive, sample_motion
 from flexjax.kinematics import UnreachableError

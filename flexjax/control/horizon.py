@@ -103,7 +103,7 @@ import numpy as np
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass
-from flexjax.bound import set_efforts
+from flexjax.bound.sweep import set_efforts
 from flexjax.constants import ModelConstants
 from flexjax.control.lqg import (
     DEFAULT_FORCE_NOISE,
@@ -156,7 +156,7 @@ class HorizonProblem(MemberProblem):
 
     def effort(self, multiplier: float) -> float:
         """The member's effort at the set multiplier μ of the benchmark's set floor,
-        e = μ loss_vib_none / n (`flexjax.bound.set_efforts`)."""
+        e = μ loss_vib_none / n (`flexjax.bound.sweep.set_efforts`)."""
         return float(set_efforts([multiplier], [self.loss_vib_none], self.n_values)[0, 0])
 
 

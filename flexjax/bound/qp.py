@@ -1,4 +1,5 @@
-"""The non-causal optimum per member: the bound of MODEL.md §7.
+"""The QP of one member: the bound of MODEL.md §7 at each effort weight, and its
+certified floor.
 
 For one member — its plant `constants`, its `drive` (the rigid forcing per plant step)
 and its initial state q₀ — and an effort weight e > 0, the bound is
@@ -79,8 +80,8 @@ loss_vib(V) ≥ lower_k − e_k ΣV², and at any budget b (v_rms)
 
 the supporting lines L ≥ L_k − μ_k (s − s_k) of MODEL.md §7 with s = ΣV², μ_k = e_k and
 L_k + e_k s_k = lower_k. (Linear interpolation between sweep points would lie above the
-front.) For a set (`set_floor`) the same holds for the mean score against the pooled
-budget.
+front.) For a set (`flexjax.bound.sweep.set_floor`) the same holds for the mean score
+against the pooled budget.
 
 Scope: the feasible set is voltages held per control period of `constants` (the
 comparison's T_c) on the member's plant, with noise-free knowledge of everything; no
@@ -88,21 +89,15 @@ clip and no penalty. The QP algebra runs in float64 NumPy; the per-period maps a
 computed in the dtype of `constants` (float32 members are exact only to float32). The
 library never changes JAX's configuration: enable x64 for reference-quality bounds.
 
-Cache: `bound_front(..., cache_dir=path)` stores each front as one `.npz` named by a
-SHA-256 of the member's arrays (every leaf of the constants, the drive, the initial
-state), the effort list, the weights, V_sat, the dtype and this module's version,
-written atomically (temporary file, then rename). No cache unless a folder is given.
+The sweep of a set over efforts and the disk cache are `flexjax.bound.sweep` and
+`flexjax.bound.cache`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -112,28 +107,23 @@ from jax import Array
 from flexjax.constants import ModelConstants
 from flexjax.drive import Drive
 from flexjax.loop import Measurement
-from flexjax.member_problem import MemberProblem, member_problem, period_maps
+from flexjax.member_problem import MemberProblem, member_problem
 from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights
 from flexjax.plant import PlantState
 from flexjax.rollout import record_cost, rollout
 
 __all__ = [
+    "N_LINKS",
     "BoxSolution",
+    "Eigen",
     "Front",
     "MemberQP",
-    "SetFloor",
-    "bound_front",
-    "bound_set",
-    "member_key",
+    "as_efforts",
     "quadratic",
-    "period_maps",
     "replay_loss_vib",
-    "set_efforts",
-    "set_floor",
     "voltage_schedule",
 ]
 
-VERSION = "flexjax.bound/1"
 N_LINKS = 3
 
 
@@ -490,7 +480,7 @@ class MemberQP:
         optimum; where it exceeds V_sat (and `box`), the box QP (`solve_box`). With
         `box=False` the points are the unconstrained optimum (a lower bound of the boxed
         one, not necessarily feasible)."""
-        efforts = _efforts(efforts)
+        efforts = as_efforts(efforts)
         v_sat = self.v_saturation if v_saturation is None else float(v_saturation)
         k = efforts.size
         loss = np.empty(k)
@@ -534,7 +524,8 @@ def _projected_norm(grad: np.ndarray, v: np.ndarray, v_sat: float) -> float:
     return float(np.linalg.norm(pg))
 
 
-def _efforts(efforts) -> np.ndarray:
+def as_efforts(efforts) -> np.ndarray:
+    """`efforts` as a (K,) float64 array of finite values > 0 (K ≥ 1); raises otherwise."""
     e = np.atleast_1d(np.asarray(efforts, dtype=np.float64))
     if e.ndim != 1 or e.size == 0 or not np.all(np.isfinite(e) & (e > 0)):
         raise ValueError(f"efforts must be a non-empty list of finite values > 0, got {efforts!r}")
@@ -597,7 +588,7 @@ def _check_against_rollout(qp: MemberQP, constants, drive, initial_state, weight
 
 
 # ---------------------------------------------------------------------------------------
-# fronts and floors
+# the front of a member: the optimum at several efforts
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -653,186 +644,3 @@ class Front:
             **kw, loss_vib_none=float(arrays["loss_vib_none"]), n_values=int(arrays["n_values"]),
             v_saturation=float(arrays["v_saturation"]), cached=cached,
         )  # fmt: skip
-
-
-def _hash_tree(digest, name: str, tree) -> None:
-    digest.update(f"<{name}>".encode())
-    if tree is None:
-        digest.update(b"None")
-        return
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
-    digest.update(str(treedef).encode())
-    for path, leaf in leaves:
-        a = np.asarray(leaf)
-        digest.update(f"{jax.tree_util.keystr(path)}:{a.dtype.str}:{a.shape}".encode())
-        digest.update(np.ascontiguousarray(a).tobytes())
-
-
-def member_key(
-    constants: ModelConstants,
-    drive: Drive,
-    initial_state: PlantState | None,
-    efforts,
-    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
-    v_saturation: float | None = None,
-    box: bool = True,
-) -> str:
-    """The cache key of a front: a SHA-256 of every leaf of the constants (and the static
-    dt, substeps), the drive, the initial state, the efforts, the vibration weights,
-    V_sat, `box`, the dtype and `VERSION`."""
-    digest = hashlib.sha256(VERSION.encode())
-    _hash_tree(digest, "constants", constants)
-    _hash_tree(digest, "drive", drive)
-    _hash_tree(digest, "initial_state", initial_state)
-    digest.update(_efforts(efforts).tobytes())
-    digest.update(repr(weights.vibration_only()).encode())
-    digest.update(repr((v_saturation, bool(box), str(constants.omega.dtype))).encode())
-    return digest.hexdigest()
-
-
-def _save_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def bound_front(
-    constants: ModelConstants,
-    drive: Drive,
-    initial_state: PlantState | None,
-    efforts: Sequence[float],
-    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
-    cache_dir: str | os.PathLike | None = None,
-    *,
-    v_saturation: float | None = None,
-    box: bool = True,
-    qp: MemberQP | None = None,
-) -> Front:
-    """The member's front: the bound at every effort e_k (module docstring).
-
-    Args:
-        constants, drive, initial_state, weights: the member (`quadratic`).
-        efforts: (K,) effort weights e_k > 0 (1/V²) on ΣV².
-        cache_dir: a folder for the disk cache (None: no cache). A front is read back
-            only if every member array, the efforts, the weights and V_sat match.
-        v_saturation: the box (V; None: `constants.v_saturation`). The rollout clips at
-            `constants.v_saturation`: a larger box gives voltages that do not replay.
-        box: enforce |V| ≤ V_sat (False: the unconstrained optimum at every e, which
-            lower-bounds the boxed one but may exceed V_sat).
-        qp: the member's `quadratic` when already built (it must be of these inputs).
-
-    Returns a `Front`: per e_k loss_vib, ΣV², v_rms, v_peak, the voltages (K, N_c, 3, m),
-    the certified `lower` bound and the KKT residual; `floor_at(budget)`.
-    """
-    path = None
-    if cache_dir is not None:
-        key = member_key(constants, drive, initial_state, efforts, weights, v_saturation, box)
-        path = Path(cache_dir) / f"front-{key[:40]}.npz"
-        if path.exists():
-            try:
-                with np.load(path) as data:
-                    return Front.from_arrays(data, cached=True)
-            except (OSError, ValueError, KeyError):
-                pass  # unreadable: recompute and overwrite
-    qp = quadratic(constants, drive, initial_state, weights) if qp is None else qp
-    front = qp.front(efforts, v_saturation=v_saturation, box=box)
-    if path is not None:
-        _save_atomic(path, front.to_arrays())
-    return front
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class SetFloor:
-    """The floor of a set's mean score against its pooled budget (module docstring).
-
-    Sweep point k: each member i at effort e_ik = μ_k loss_vib_none,i / n_i
-    (`set_efforts`); score = mean_i loss_vib_ik / loss_vib_none,i; budget = the pooled
-    v_rms, sqrt(mean_i v_rms_ik²); lower = mean_i lower_ik / loss_vib_none,i, so that any
-    set of box-feasible voltages with pooled budget b has a mean score ≥ lower_k − μ_k b².
-    """
-
-    multipliers: np.ndarray  # (K,) μ_k, 1/V² (on the pooled mean square b²)
-    score: np.ndarray  # (K,)
-    budget: np.ndarray  # (K,) pooled v_rms, V
-    lower: np.ndarray  # (K,)
-    v_peak: np.ndarray  # (K,) max over the members, V
-
-    def floor_at(self, budget) -> np.ndarray | float:
-        """The certified floor of the mean score at pooled budget `budget` (V, any shape):
-        max(0, max_k (lower_k − μ_k b²))."""
-        b = np.asarray(budget, dtype=np.float64)
-        out = np.maximum(0.0, np.max(self.lower - self.multipliers * b[..., None] ** 2, axis=-1))
-        return float(out) if out.ndim == 0 else out
-
-
-def set_efforts(multipliers, loss_vib_none, n_values) -> np.ndarray:
-    """Member efforts (B, K) of the set sweep: e_ik = μ_k loss_vib_none,i / n_i.
-
-    Minimising loss_vib_i + e_ik ΣV_i² for every member minimises the set's
-    mean score + μ_k × pooled mean square (mean_i v_rms_i²). For members of one
-    duration (n_i = n) these are MODEL.md §7's weights e·loss_vib_none,i with e = μ/n.
-    """
-    mu = _efforts(multipliers)
-    none = np.asarray(loss_vib_none, dtype=np.float64).reshape(-1)
-    n = np.broadcast_to(np.asarray(n_values, dtype=np.float64), none.shape)
-    if not np.all(np.isfinite(none) & (none > 0)):
-        raise ValueError(f"loss_vib_none must be finite and > 0, got {loss_vib_none!r}")
-    return mu[None, :] * (none / n)[:, None]
-
-
-def set_floor(fronts: Sequence[Front], loss_vib_none=None) -> SetFloor:
-    """The set floor from member fronts swept at `set_efforts` (checked: every member's
-    e_ik n_i / loss_vib_none,i must give the same μ_k). `loss_vib_none` (B,) defaults to
-    each front's own uncontrolled loss_vib."""
-    if not fronts:
-        raise ValueError("set_floor needs at least one front")
-    none = np.asarray(
-        [f.loss_vib_none for f in fronts] if loss_vib_none is None else loss_vib_none, np.float64
-    )
-    if none.shape != (len(fronts),):
-        raise ValueError(f"loss_vib_none must have one value per front, got shape {none.shape}")
-    mus = np.stack([f.efforts * f.n_values / l0 for f, l0 in zip(fronts, none, strict=True)])
-    mu = mus.mean(axis=0)
-    if not np.allclose(mus, mu, rtol=1e-9, atol=0):
-        raise ValueError(
-            "the fronts were not swept at one set multiplier (efforts e_ik must be "
-            "μ_k loss_vib_none,i / n_i: use set_efforts)"
-        )
-    score = np.mean([f.loss_vib / l0 for f, l0 in zip(fronts, none, strict=True)], axis=0)
-    lower = np.mean([f.lower / l0 for f, l0 in zip(fronts, none, strict=True)], axis=0)
-    budget = np.sqrt(np.mean([f.v_rms**2 for f in fronts], axis=0))
-    peak = np.max([f.v_peak for f in fronts], axis=0)
-    return SetFloor(multipliers=mu, score=score, budget=budget, lower=lower, v_peak=peak)
-
-
-def bound_set(
-    members: Sequence[tuple[ModelConstants, Drive, PlantState | None]],
-    multipliers: Sequence[float],
-    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
-    cache_dir: str | os.PathLike | None = None,
-    *,
-    v_saturation: float | None = None,
-    box: bool = True,
-) -> tuple[SetFloor, list[Front]]:
-    """The set floor of `members` ((constants, drive, initial_state) each) at the set
-    multipliers μ_k (`set_efforts`), and the member fronts. Each member's uncontrolled
-    loss_vib comes from a rollout of zero volts (`replay_loss_vib`), so that the efforts,
-    and with them the cache keys, are known before any QP is built."""
-    fronts = []
-    for constants, drive, state in members:
-        n_c = drive.dq.shape[0] // constants.substeps
-        m = constants.actuator_matrix.shape[-2]
-        zeros = jnp.zeros((n_c, N_LINKS, m), constants.omega.dtype)
-        none = replay_loss_vib(constants, drive, zeros, state, weights)
-        efforts = set_efforts(multipliers, [none], N_LINKS * m * n_c)[0]
-        front = bound_front(constants, drive, state, efforts, weights, cache_dir,
-                            v_saturation=v_saturation, box=box)  # fmt: skip
-        fronts.append(dataclasses.replace(front, loss_vib_none=none))
-    return set_floor(fronts), fronts
