@@ -16,7 +16,8 @@ EMC, or any `flexjax.control.ModalGains` at the env's control period), and
 Defaults at the env's control period T (1 ms): modes whose frequency lies below the
 Nyquist frequency 1/(2T) are controlled (modes 1–2 at 1 ms, up to three), and the
 "estimated" velocity filter's cutoff is min(2 kHz, 0.4/T) (400 Hz at 1 ms: it must lie
-below Nyquist, MODEL.md §6).
+below Nyquist, MODEL.md §6): `flexjax.control.modal.controlled_modes` and
+`velocity_cutoff_hz`, the rules the harness uses too.
 """
 
 from __future__ import annotations
@@ -33,7 +34,12 @@ from envs import functional as F
 from flexjax._pytree import pytree_dataclass, static_field
 from flexjax.constants import ModelConstants, model_constants
 from flexjax.control.emc import imsc_gains
-from flexjax.control.modal import DEFAULT_CUTOFF_HZ, ModalGains, modal_feedback
+from flexjax.control.modal import (
+    ModalGains,
+    controlled_modes,
+    modal_feedback,
+    velocity_cutoff_hz,
+)
 from flexjax.drive import rigid_drive, sample_motion
 from flexjax.loop import Measurement, measure
 from flexjax.presets import (
@@ -65,17 +71,16 @@ def _base(env: Any) -> Any:
 
 
 def default_r_ctrl(env: Any) -> int:
-    """Controlled modes: those below the Nyquist frequency of the control period, ≤ 3."""
+    """Controlled modes at the env's control period (`flexjax.control.modal.controlled_modes`:
+    those below the Nyquist frequency, at most 3 and at most the patch count, at least 1)."""
     base = _base(env)
-    omega = np.asarray(base.params.constants.omega[0])
-    nyquist = 0.5 / base.params.period
-    below = int(np.sum(omega / (2 * math.pi) < nyquist))
-    return max(1, min(3, below, base.plant_params.patches.n_patches))
+    return controlled_modes(base.params.constants, base.params.period)
 
 
 def default_cutoff_hz(env: Any) -> float:
-    """Velocity-filter cutoff: min(2 kHz, 0.4 / T) (below the Nyquist frequency)."""
-    return min(DEFAULT_CUTOFF_HZ, 0.4 / _base(env).params.period)
+    """Velocity-filter cutoff at the env's control period
+    (`flexjax.control.modal.velocity_cutoff_hz`: min(2 kHz, 0.4 / T))."""
+    return velocity_cutoff_hz(_base(env).params.period)
 
 
 @pytree_dataclass

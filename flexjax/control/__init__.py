@@ -30,12 +30,14 @@ from flexjax.control.lqg import LQG, LQGState, lqg, lqg_model, lqg_params
 from flexjax.control.lqr import lqr_gains
 from flexjax.control.modal import (
     ModalGains,
+    controlled_modes,
     modal_coordinates,
     modal_estimate,
     modal_feedback,
     modal_filter_matrix,
     modal_law,
     synthesizer_matrix,
+    velocity_cutoff_hz,
 )
 from flexjax.control.open_loop import constant_voltage, no_control
 from flexjax.control.ppf import PPF, ppf
@@ -52,6 +54,7 @@ __all__ = [
     "RateEstimator",
     "VelocityFeedback",
     "constant_voltage",
+    "controlled_modes",
     "delayed",
     "delayed_init",
     "emc_gains",
@@ -83,6 +86,7 @@ __all__ = [
     "replay",
     "replay_params",
     "synthesizer_matrix",
+    "velocity_cutoff_hz",
     "velocity_feedback",
     "with_feedback",
 ]

@@ -9,10 +9,12 @@ f_u = −g_q q̂ − g_v q̂̇ per unit modal mass; F = m ⊙ f_u; V_a = W_a F. 
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from flexjax._pytree import pytree_dataclass, static_field
@@ -29,10 +31,35 @@ __all__ = [
     "modal_estimate",
     "modal_law",
     "modal_feedback",
+    "controlled_modes",
+    "velocity_cutoff_hz",
     "DEFAULT_CUTOFF_HZ",
+    "MAX_CONTROLLED_MODES",
 ]
 
 DEFAULT_CUTOFF_HZ = 2000.0
+MAX_CONTROLLED_MODES = 3
+
+
+def controlled_modes(constants: ModelConstants, control_period: float) -> int:
+    """The default number r_ctrl of modes a modal controller controls at the control
+    period T_c (s) on the plant `constants` (one plant, omega (3, r)): the modes of link 1
+    whose frequency ω_j / 2π lies strictly below the Nyquist frequency 1 / (2 T_c), at
+    most `MAX_CONTROLLED_MODES` (3) and at most the patch count m (the modal filter
+    separates at most m modes), and at least 1.
+
+    E.g. link-1 modes at 100, 300, 600 Hz, … and m = 3: 2 at 1 ms (Nyquist 500 Hz), 3 at
+    0.5 ms, 1 at 10 ms (none below 50 Hz)."""
+    nyquist = 0.5 / control_period
+    below = int(np.sum(np.asarray(constants.omega[0]) / (2 * math.pi) < nyquist))
+    return max(1, min(MAX_CONTROLLED_MODES, below, constants.n_patches))
+
+
+def velocity_cutoff_hz(control_period: float) -> float:
+    """The default cutoff (Hz) of the estimated modal velocity's low-pass filter at the
+    control period T_c (s): min(`DEFAULT_CUTOFF_HZ` = 2000, 0.4 / T_c), below the
+    Nyquist frequency 0.5 / T_c (MODEL.md §6). E.g. 400 Hz at 1 ms, 2000 Hz at 0.1 ms."""
+    return min(DEFAULT_CUTOFF_HZ, 0.4 / control_period)
 
 
 def _check_modes(constants: ModelConstants, r_ctrl: int) -> None:

@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 
 from flexjax import Drive, PlantParams, PlantState, model_constants
-from flexjax.control import modal_filter_matrix, synthesizer_matrix
+from flexjax.control import (
+    controlled_modes,
+    modal_filter_matrix,
+    synthesizer_matrix,
+    velocity_cutoff_hz,
+)
 from tests.flexjax._reference import patch_matrix_reference, pinned_free_roots, rollout_jit
 
 THETA = pinned_free_roots(5)
@@ -18,6 +23,36 @@ LAMBDA_S, LAMBDA_A = PATCHES.sensor_constant, PATCHES.actuator_constant
 @pytest.fixture(scope="module")
 def constants():
     return model_constants(PlantParams())
+
+
+@pytest.mark.parametrize(
+    "period, patches, want",
+    [
+        (1e-3, 3, 2),  # Nyquist 500 Hz: 100 and 300 Hz below
+        (5e-4, 3, 3),  # 1 kHz: 100, 300, 520, 600 Hz below; at most 3
+        (1e-4, 3, 3),  # 5 kHz: every mode below; at most 3
+        (1e-4, 2, 2),  # two patches: at most 2
+        (4e-3, 3, 1),  # 125 Hz: 100 Hz below
+        (1e-2, 3, 1),  # 50 Hz: none below, at least 1
+    ],
+)
+def test_controlled_modes_by_hand(constants, period, patches, want):
+    """Link-1 modes at 100, 300, 520, 600, 2500 Hz (links 2, 3 far above: only link 1
+    counts): the modes strictly below 1 / (2 T_c), at most 3 and m, at least 1."""
+    hz = np.array([[100.0, 300.0, 520.0, 600.0, 2500.0], [1e5] * 5, [1e5] * 5])
+    plant = constants.replace(
+        omega=jnp.asarray(2 * np.pi * hz), sensor_matrix=constants.sensor_matrix[:, :patches]
+    )
+    assert plant.n_patches == patches
+    assert controlled_modes(plant, period) == want
+
+
+@pytest.mark.parametrize(
+    "period, want", [(1e-3, 400.0), (5e-4, 800.0), (2e-4, 2000.0), (1e-4, 2000.0), (2e-3, 200.0)]
+)
+def test_velocity_cutoff_by_hand(period, want):
+    """min(2000 Hz, 0.4 / T_c)."""
+    assert velocity_cutoff_hz(period) == pytest.approx(want, rel=1e-15)
 
 
 def test_modal_filter_inverts_the_sensors_when_square(constants):
