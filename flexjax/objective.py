@@ -36,6 +36,7 @@ __all__ = [
     "DEFAULT_WEIGHTS",
     "ObjectiveWeights",
     "cost_rate",
+    "effort_measure",
     "phase_weight",
     "vibration_rate",
     "voltage_rate",
@@ -98,6 +99,12 @@ def phase_weight(weights: ObjectiveWeights, since_stop: Array) -> Array:
     return jnp.where(residual, weights.residual * (1 + weights.settling * late), weights.motion)
 
 
+def effort_measure(v_act: Array, voltage_ref_v: float) -> Array:
+    """mean((V_a / V_ref)²) over the patches of `v_act` (3, m): the effort term of the
+    cost rate per unit effort weight (1/s)."""
+    return jnp.mean((v_act / voltage_ref_v) ** 2)
+
+
 def voltage_rate(
     weights: ObjectiveWeights, v_saturation: Array, v_cmd: Array, v_act: Array
 ) -> Array:
@@ -110,7 +117,7 @@ def voltage_rate(
     voltages of a run whose kernel summed only the vibration part. The voltages are held
     over a control period, so over one period the terms sum to this rate times T_c.
     """
-    effort = weights.effort * jnp.mean((v_act / weights.voltage_ref_v) ** 2)
+    effort = weights.effort * effort_measure(v_act, weights.voltage_ref_v)
     excess = jax.nn.relu(jnp.abs(v_cmd) - v_saturation) / weights.voltage_ref_v
     saturation = weights.saturation * jnp.mean(excess**2)
     return effort + saturation

@@ -2,7 +2,8 @@
 
 - `parametrisations`: what is tuned (`EMCTuning`, `IMSCTuning`, `WeightingTuning`);
 - `batch`: robust batches, trajectories × plant draws (`build_batch`, `RobustBatch`);
-- `loss`: the objective summed over each rollout, averaged over the batch (`make_loss`);
+- `loss`: the objective summed over each rollout (`controller_losses`, any controller;
+  `rollout_losses`, modal feedback), averaged over the batch (`make_loss`);
 - `optimize`: the optax loop with early stopping and rejected non-finite steps.
 
 The trajectories come from `flexjax.trajectories.sample_trajectories` and the plants from
@@ -10,7 +11,7 @@ The trajectories come from `flexjax.trajectories.sample_trajectories` and the pl
 """
 
 from flexjax.tuning.batch import InitialDisturbance, Member, RobustBatch, build_batch, shard_batch
-from flexjax.tuning.loss import batch_loss, make_loss, rollout_losses
+from flexjax.tuning.loss import batch_loss, controller_losses, make_loss, rollout_losses
 from flexjax.tuning.optimize import (
     OptimizationResult,
     OptimizerConfig,
@@ -50,6 +51,7 @@ __all__ = [
     "WeightingTuning",
     "batch_loss",
     "build_batch",
+    "controller_losses",
     "make_loss",
     "make_optimizer",
     "make_parametrisation",

@@ -16,8 +16,10 @@ import pytest
 
 import flexjax as fj
 from flexjax.control.emc import emc_gains, imsc_gains
+from flexjax.control.fir import FIR, canceller_matrix, fir_with_feedback
 from flexjax.control.modal import ModalGains, modal_feedback
 from flexjax.gains_file import GainsFileError, load_gains, save_gains
+from flexjax.objective import ObjectiveWeights
 from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING, paper_experiment_emc
 from flexjax.randomize import DRAWN_LEAVES, PlantSpread, draw_many
 from flexjax.rollout import record_cost, rollout_batch
@@ -29,10 +31,12 @@ from flexjax.tuning import (
     RobustBatch,
     WeightingTuning,
     build_batch,
+    controller_losses,
     make_loss,
     optimize,
     rollout_losses,
 )
+from train import tune_ff
 
 pytest.importorskip("optax")
 
@@ -275,6 +279,88 @@ def test_shared_drive_batch(params, constants, emc):
     )
     np.testing.assert_allclose(losses, jax.jit(rollout_losses)(emc, own), rtol=1e-13)
     np.testing.assert_allclose(losses, losses[0], rtol=1e-13)  # zero tolerances: one plant
+
+
+# --------------------------------------------------------------------------- one loss
+
+
+def _ff_emc(params, constants, emc, batch):
+    """A FIR + EMC problem on the tiny batch: taps at every lag of a window H = 2, P = 1
+    off the canceller's, EMC's gains off the paper's, each member's own plan, 5 mV noise
+    drawn per member (`train.tune_ff`'s layout)."""
+    robust, members = batch
+    tuning = tune_ff.FFEMCTuning(history=2, preview=1, r_ff=3)
+    canceller = canceller_matrix(constants, 3)
+    data = tune_ff.tuning_data(robust, tiny_trajectories(3), members, params, constants,
+                               HORIZON_S, 3, 5e-3, jax.random.key(5))  # fmt: skip
+    rng = np.random.default_rng(4)
+    theta = tuning.init(emc, scale=0.5)
+    theta = jax.tree.map(lambda x: x + rng.normal(scale=0.3, size=np.shape(x)), theta)
+    return tuning, canceller, data, theta
+
+
+def _controller_losses_of_ff_emc(theta, tuning, canceller, base, data, weights, effort=None):
+    """`train.tune_ff.ff_emc_losses` as one call of `controller_losses`."""
+    fir, gains = tuning.controller_params(theta, canceller, base, data.features)
+    axes = (FIR(taps=None, features=0, history=tuning.history, preview=tuning.preview), None)
+    return controller_losses(
+        fir_with_feedback(modal_feedback), (fir, gains), (fir.init_state(), gains.init_state()),
+        data.batch, weights, controller_axes=axes, noise=data.noise,
+        effort=weights.effort if effort is None else effort,
+    )  # fmt: skip
+
+
+def test_controller_losses_is_the_fir_emc_loss_of_tune_ff(params, constants, emc, batch):
+    """`controller_losses` gives bitwise the values of `train.tune_ff.ff_emc_losses` and
+    `ff_emc_loss` (the same rollout, record and sums), at the weights' effort, a given
+    effort and a traced one, and their gradient; and at the weights' own effort the split
+    sum equals the kernel's sum of the full objective to round-off."""
+    tuning, canceller, data, theta = _ff_emc(params, constants, emc, batch)
+    weights = ObjectiveWeights()
+    for effort in (None, 3.0):
+        want = tune_ff.ff_emc_losses(theta, tuning, canceller, emc, data, weights, effort)
+        got = _controller_losses_of_ff_emc(theta, tuning, canceller, emc, data, weights, effort)
+        assert got.shape == (4,) and np.all(np.asarray(got) > 0)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        mean = tune_ff.ff_emc_loss(theta, tuning, canceller, emc, data, weights, effort)
+        assert float(jnp.mean(got)) == float(mean)
+
+    def ours(p, e):
+        return jnp.mean(_controller_losses_of_ff_emc(p, tuning, canceller, emc, data, weights, e))
+
+    def theirs(p, e):
+        return tune_ff.ff_emc_loss(p, tuning, canceller, emc, data, weights, e)
+
+    value, grad = jax.jit(jax.value_and_grad(ours))(theta, 0.7)
+    value_want, grad_want = jax.jit(jax.value_and_grad(theirs))(theta, 0.7)
+    assert float(value) == float(value_want)
+    flat, flat_want = (np.asarray(jax.flatten_util.ravel_pytree(g)[0]) for g in (grad, grad_want))
+    np.testing.assert_array_equal(flat, flat_want)
+    assert np.all(flat != 0)
+
+    fir, gains = tuning.controller_params(theta, canceller, emc, data.features)
+    axes = (FIR(taps=None, features=0, history=tuning.history, preview=tuning.preview), None)
+    whole = controller_losses(
+        fir_with_feedback(modal_feedback), (fir, gains), (fir.init_state(), gains.init_state()),
+        data.batch, weights, controller_axes=axes, noise=data.noise,
+    )  # fmt: skip
+    split = _controller_losses_of_ff_emc(theta, tuning, canceller, emc, data, weights)
+    np.testing.assert_allclose(np.asarray(split), np.asarray(whole), rtol=1e-12, atol=0)
+
+
+def test_rollout_losses_is_the_summed_record_cost(emc, batch):
+    """The modal-feedback case of `controller_losses` (no effort given: the kernel's own
+    sum of the objective) is the sum of `record_cost` of one `rollout_batch`."""
+    robust, _ = batch
+    run = rollout_batch(robust.constants, robust.drive, modal_feedback, emc, emc.init_state(),
+                        robust.initial_state, record_cost, in_axes=robust.in_axes)  # fmt: skip
+    want = np.asarray(run.recorded).sum(-1)  # NumPy's summation order: to round-off
+    for got in (
+        rollout_losses(emc, robust),
+        controller_losses(modal_feedback, emc, emc.init_state(), robust),
+    ):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-14, atol=0)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(jnp.sum(run.recorded, -1)))
 
 
 # --------------------------------------------------------------------------- the loop
