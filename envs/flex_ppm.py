@@ -42,8 +42,8 @@ import jax
 import numpy as np
 from gymnasium import spaces
 
+from flexjax.divergence import DEFLECTION, NON_FINITE
 from flexjax.drive import sample_motion
-from flexjax.metrics import DIVERGENCE_DEFLECTION_M
 
 from . import functional as F
 from .compiled import compiled
@@ -58,13 +58,12 @@ def jax_key(seed: int) -> jax.Array:
 
 
 def termination_reason(code: int, w_max: float, t: float) -> str:
-    """The text of `info["termination_reason"]` for a divergence code (`F.DIVERGENCE_CODES`)."""
+    """The text of `info["termination_reason"]` for a divergence code (`F.DIVERGENCE_CODES`):
+    "diverged at t=… s: " and the reason of `flexjax.divergence`, with the deflection
+    w_max (m) in mm after a deflection's."""
     if code == 1:
-        return f"diverged at t={t:.6g} s: non-finite state"
-    return (
-        f"diverged at t={t:.6g} s: patch deflection {w_max * 1e3:.3g} mm exceeds "
-        f"{DIVERGENCE_DEFLECTION_M * 1e3:g} mm"
-    )
+        return f"diverged at t={t:.6g} s: {NON_FINITE}"
+    return f"diverged at t={t:.6g} s: {DEFLECTION} ({w_max * 1e3:.3g} mm)"
 
 
 class FlexPPMEnv(gym.Env):

@@ -35,11 +35,9 @@ that MODEL.md leaves open, chosen here:
   uncontrolled run): sqrt(Σ w_qs²) / sqrt(Σ w²) over the motion samples and the three
   links (per link on `.linkN`), w_qs = Σ_j Y_j q_qs,j with q_qs = f / ω²
   (`flexjax.drive.quasi_static`).
-- Spectra: periodic Hann window on the mean-removed signal, amplitude-corrected so that
-  a tone of amplitude A on a whole number of periods peaks at exactly A
-  (`amplitude_spectrum`). A reduction is 100 (1 − A_controlled / A_uncontrolled), A the
-  peak within ±10 % of f_j of q̂_ij over the whole run; None without q̂ (or without
-  mode j in q̂ or in the reference).
+- Spectra (`flexjax.spectra`): amplitude-corrected Hann spectra. A reduction is
+  100 (1 − A_controlled / A_uncontrolled), A the peak within ±10 % of f_j of q̂_ij over
+  the whole run; None without q̂ (or without mode j in q̂ or in the reference).
 - `v_act` row n is held from t_n to t_{n+1} (in a trace the last row repeats and holds
   for no time): ∫V² dt = Σ_{n<N−1} V_n² (t_{n+1} − t_n) exactly, and `v_rms` is the
   square root of its time mean. Records of whole control periods (the harness's,
@@ -49,23 +47,16 @@ that MODEL.md leaves open, chosen here:
   links; reductions mean over the controlled links; v_peak, v_rms over all 9 patches;
   control_energy, vib_energy summed. Per-link values carry `.link1` … `.link3` (not the
   losses and the score: the kernel's cost is one number per period).
-- Over members (`summarize`): mean and population std of every key over the runs that
-  did not diverge; for `score` also a 95 % percentile-bootstrap interval of the mean
-  (`bootstrap_interval`, seeded); `v_rms.pooled`, the set's budget (`pooled_v_rms`);
-  `settling_s.median` and `settling_s.settled` (the fraction of runs that settle).
-- `bound_fraction` (1 − score) / (1 − score_bound) needs the bound at the run's budget
-  (`flexjax.bound`); `bound_fraction` here is the formula, with 0 for zero voltage.
-- Divergence (`divergence`): a run is diverged (every metric None, `diverged` True,
-  `diverged_at_s` its time) when a state is non-finite or a patch-centre deflection
-  exceeds 5 mm (`find_divergence`: the first such sample), or, given `v_saturation`,
-  when it is a saturated limit cycle (`find_limit_cycle`): some patch holds
-  |V_a| ≥ V_sat (1 − 1e−12) on more than 10 % of the residual samples (any one patch
-  suffices: a single actuator pinned at the rail is the symptom; the time is that of the
-  sample at which its count first exceeds 10 % of the residual samples). The earlier of
-  the two is reported, with `diverged_reason` (one of `DIVERGENCE_REASONS`) when
-  `v_saturation` is given. V_sat is the amplifier limit: a candidate clipped to a lower
-  comparison limit is not a limit cycle when it sits there. No metric is ever NaN:
-  inputs that would give one raise.
+- Over members (`summarize`), the pooled budget and `bound_fraction`'s formula:
+  `flexjax.statistics`.
+- Divergence (`flexjax.divergence`, the one definition): a run is diverged (every metric
+  None, `diverged` True, `diverged_at_s` its time) at its first non-finite or
+  over-5-mm sample, or, given `v_saturation`, when it is a saturated limit cycle; the
+  earlier of the two is reported, with `diverged_reason` (one of `DIVERGENCE_REASONS`)
+  when `v_saturation` is given. No metric is ever NaN: inputs that would give one raise.
+
+The names of `flexjax.divergence`, `flexjax.spectra` and `flexjax.statistics` that this
+module exported before they moved there are still importable from here (`__all__`).
 """
 
 from __future__ import annotations
@@ -76,6 +67,26 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from flexjax.divergence import (
+    DIVERGENCE_DEFLECTION_M,
+    DIVERGENCE_REASONS,
+    LIMIT_CYCLE_FRACTION,
+    SATURATION_TOLERANCE,
+    STATUS_KEYS,
+    divergence,
+    find_divergence,
+    find_limit_cycle,
+)
+from flexjax.spectra import SPECTRAL_BAND, amplitude_spectrum, peak_amplitude
+from flexjax.statistics import (
+    BOOTSTRAP_RESAMPLES,
+    CONFIDENCE,
+    bootstrap_interval,
+    bound_fraction,
+    pooled_v_rms,
+    summarize,
+)
 
 __all__ = [
     "BOOTSTRAP_RESAMPLES",
@@ -113,22 +124,7 @@ __all__ = [
     "trace_metrics",
 ]
 
-# 5 mm at a patch centre: ~35× the largest uncontrolled patch deflection of the paper
-# circle (0.14 mm), far outside the linear small-deflection model (MODEL.md §7).
-DIVERGENCE_DEFLECTION_M = 5e-3
-# A saturated limit cycle: some patch at |V_a| ≥ V_sat (1 − tolerance) on more than this
-# fraction of the residual samples (MODEL.md §7).
-LIMIT_CYCLE_FRACTION = 0.10
-SATURATION_TOLERANCE = 1e-12
-DIVERGENCE_REASONS = (
-    "non-finite state",
-    "deflection above 5 mm at a patch centre",
-    "saturated limit cycle",
-)
 SETTLING_FRACTION = 0.05  # of the uncontrolled residual peak (MODEL.md §7)
-SPECTRAL_BAND = 0.10  # relative half-width of the band searched around f_j
-CONFIDENCE = 0.95  # of the bootstrap interval of a set's mean score
-BOOTSTRAP_RESAMPLES = 10_000
 
 N_LINKS = 3
 N_REDUCED_MODES = 2  # reduction_mode1_pct, reduction_mode2_pct
@@ -154,82 +150,6 @@ TABLE_KEYS = ("loss", *METRIC_KEYS)
 # Keys of a member's uncontrolled run only (train.harness adds them to "none"'s runs).
 NO_CONTROL_KEYS = ("qs_share",)
 _REDUCTION_KEYS = ("reduction_mode1_pct", "reduction_mode2_pct")
-_STATUS_KEYS = ("diverged", "diverged_at_s", "diverged_reason")
-
-
-def find_divergence(t: np.ndarray, w_patch: np.ndarray, *states: np.ndarray) -> float | None:
-    """Time of the first sample whose state is non-finite or whose patch deflection
-    exceeds `DIVERGENCE_DEFLECTION_M`, or None. Arrays have the sample axis first."""
-    found = _blow_up(t, w_patch, states)
-    return None if found is None else found[0]
-
-
-def _blow_up(t: np.ndarray, w_patch: np.ndarray, states) -> tuple[float, str] | None:
-    w = np.asarray(w_patch)
-    n = w.shape[0]
-    finite = np.isfinite(w.reshape(n, -1)).all(axis=1)
-    for s in states:
-        finite &= np.isfinite(np.asarray(s).reshape(n, -1)).all(axis=1)
-    large = np.abs(np.nan_to_num(w, nan=0.0)).reshape(n, -1).max(axis=1) > DIVERGENCE_DEFLECTION_M
-    hits = np.flatnonzero(~finite | large)
-    if not hits.size:
-        return None
-    first = hits[0]
-    reason = DIVERGENCE_REASONS[0] if not finite[first] else DIVERGENCE_REASONS[1]
-    return float(np.asarray(t)[first]), reason
-
-
-def find_limit_cycle(
-    t: np.ndarray, v_act: np.ndarray, v_saturation: float, motion_end_s: float
-) -> float | None:
-    """Time at which the run becomes a saturated limit cycle, or None: the residual
-    sample (t ≥ `motion_end_s`) at which the count of residual samples with |V_a| ≥
-    V_sat (1 − `SATURATION_TOLERANCE`) on one patch first exceeds `LIMIT_CYCLE_FRACTION`
-    of the residual samples (the earliest over the patches). `v_act` (N, 3, m) or any
-    (N, ...) array, `v_saturation` the amplifier limit (V)."""
-    t = np.asarray(t, dtype=float)
-    v = np.asarray(v_act, dtype=float)
-    if not (np.isfinite(v_saturation) and v_saturation > 0):
-        raise ValueError(f"v_saturation must be finite and > 0, got {v_saturation!r}")
-    residual = t >= motion_end_s
-    n_residual = int(residual.sum())
-    if not n_residual:
-        return None
-    with np.errstate(invalid="ignore"):
-        pinned = np.abs(v[residual].reshape(n_residual, -1)) >= v_saturation * (
-            1 - SATURATION_TOLERANCE
-        )
-    count = np.cumsum(pinned, axis=0)  # (n_residual, patches)
-    over = count > LIMIT_CYCLE_FRACTION * n_residual
-    if not over.any():
-        return None
-    first = int(np.flatnonzero(over.any(axis=1))[0])
-    return float(t[residual][first])
-
-
-def divergence(
-    t: np.ndarray,
-    w_patch: np.ndarray,
-    *states: np.ndarray,
-    v_act: np.ndarray | None = None,
-    v_saturation: float | None = None,
-    motion_end_s: float | None = None,
-) -> tuple[float, str] | None:
-    """(time, reason) of a diverged run, or None (module docstring): the first
-    non-finite or over-5-mm sample (`find_divergence`), and, with `v_act`,
-    `v_saturation` and `motion_end_s`, a saturated limit cycle (`find_limit_cycle`); the
-    earlier of the two (the first on a tie). `states` (and `v_act`) are checked for
-    non-finite values."""
-    if v_act is not None:
-        states = (*states, v_act)
-    found = _blow_up(t, w_patch, states)
-    if v_saturation is not None:
-        if v_act is None or motion_end_s is None:
-            raise ValueError("the limit-cycle check needs v_act and motion_end_s")
-        at = find_limit_cycle(t, v_act, v_saturation, motion_end_s)
-        if at is not None and (found is None or at < found[0]):
-            found = (at, DIVERGENCE_REASONS[2])
-    return found
 
 
 def link_key(key: str, link: int) -> str:
@@ -332,107 +252,6 @@ def quasi_static_share(
     for i in range(N_LINKS):
         out[link_key("qs_share", i)] = float(np.sqrt(static[i] / dynamic[i]))
     return out
-
-
-def bound_fraction(score: float, score_bound: float, v_rms: float | None = None) -> float:
-    """(1 − score) / (1 − score_bound): the share of the bound's reduction that a run (or
-    a set) achieves, with `score_bound` the bound's score at the same budget (a run's own
-    v_rms; a set's pooled v_rms with its mean score, `pooled_v_rms`). A zero-voltage run
-    (`v_rms` == 0, where the bound's score is 1 too) has 0 by convention.
-
-    Raises ValueError when `score_bound` ≥ 1 at a non-zero budget (no headroom: the
-    fraction is undefined)."""
-    if v_rms is not None and float(v_rms) == 0.0:
-        return 0.0
-    headroom = 1.0 - float(score_bound)
-    if not headroom > 0:
-        raise ValueError(f"score_bound={score_bound!r} leaves no headroom at v_rms={v_rms!r} V")
-    return (1.0 - float(score)) / headroom
-
-
-def pooled_v_rms(v_rms: Sequence[float] | np.ndarray) -> float:
-    """The budget of a set (MODEL.md §7): the root of the mean of its members' squared
-    v_rms (V)."""
-    v = np.asarray(v_rms, dtype=float)
-    if v.ndim != 1 or not v.size or not (np.isfinite(v).all() and (v >= 0).all()):
-        raise ValueError(f"v_rms must be one or more finite values ≥ 0, got {v}")
-    return float(np.sqrt(np.mean(v**2)))
-
-
-def bootstrap_interval(
-    values: Sequence[float] | np.ndarray,
-    level: float = CONFIDENCE,
-    n_resamples: int = BOOTSTRAP_RESAMPLES,
-    seed: int = 0,
-) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of `values` (the members of a set):
-    `n_resamples` resamples of the members with replacement, drawn by
-    `numpy.random.default_rng(seed)` (the same seed gives the same interval), and the
-    (1 ∓ level)/2 quantiles of their means. One member gives [x, x]."""
-    x = np.asarray(values, dtype=float)
-    if x.ndim != 1 or not x.size or not np.isfinite(x).all():
-        raise ValueError(f"values must be one or more finite numbers, got {x}")
-    if not 0 < level < 1:
-        raise ValueError(f"level must lie in (0, 1), got {level!r}")
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(int(n_resamples), x.size))].mean(axis=1)
-    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
-    return float(low), float(high)
-
-
-def amplitude_spectrum(
-    x: np.ndarray, dt: float, *, axis: int = 0, n_fft: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """One-sided amplitude spectrum of `x` sampled every `dt` s along `axis`.
-
-    The mean along `axis` is removed, a periodic Hann window w_n = ½ − ½ cos(2πn/N)
-    applied, and |X_k| scaled by 2/Σw (1/Σw at 0 Hz and Nyquist): a tone A sin(2πft + φ)
-    on a whole number of periods (not at 0 Hz or near Nyquist) peaks at exactly A.
-    `n_fft` ≥ N zero-pads. Returns (freqs in Hz (K,), amplitude with `axis` of length K,
-    in the units of `x`).
-    """
-    x = np.moveaxis(np.asarray(x, dtype=float), axis, 0)
-    n = x.shape[0]
-    n_fft = n if n_fft is None else int(n_fft)
-    if n < 2 or n_fft < n:
-        raise ValueError(f"need N ≥ 2 samples and n_fft ≥ N, got N={n}, n_fft={n_fft}")
-    if not dt > 0:
-        raise ValueError(f"dt must be positive, got {dt!r}")
-    window = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(n) / n)
-    window = window.reshape((n,) + (1,) * (x.ndim - 1))
-    spectrum = np.abs(np.fft.rfft((x - x.mean(axis=0)) * window, n=n_fft, axis=0))
-    scale = np.full(spectrum.shape[0], 2.0)
-    scale[0] = 1.0
-    if n_fft % 2 == 0:
-        scale[-1] = 1.0
-    amplitude = spectrum * (scale / window.sum()).reshape((-1,) + (1,) * (x.ndim - 1))
-    return np.fft.rfftfreq(n_fft, dt), np.moveaxis(amplitude, 0, axis)
-
-
-def peak_amplitude(
-    freqs: np.ndarray,
-    amp: np.ndarray,
-    f0: float | np.ndarray,
-    band: float = SPECTRAL_BAND,
-    *,
-    axis: int = 0,
-) -> np.ndarray | float:
-    """Largest `amp` over the frequencies within `band`·f0 of `f0` (Hz), along `axis`.
-
-    `f0` is a scalar or broadcasts against `amp` without `axis`. Raises ValueError when
-    the band holds no frequency bin (the run is too short for `f0`).
-    """
-    amp = np.moveaxis(np.asarray(amp, dtype=float), axis, 0)
-    f0 = np.asarray(f0, dtype=float)
-    f = np.asarray(freqs, dtype=float)
-    inside = np.abs(f.reshape((-1,) + (1,) * max(f0.ndim, amp.ndim - 1)) - f0) <= band * f0
-    if not inside.any(axis=0).all():
-        raise ValueError(
-            f"no frequency bin within ±{band:.0%} of f0={f0.tolist()} Hz "
-            f"(bins {f[0]} … {f[-1]} Hz, spacing {f[1] - f[0]} Hz): the run is too short"
-        )
-    peak = np.where(inside, amp, -np.inf).max(axis=0)
-    return float(peak) if peak.ndim == 0 else peak
 
 
 @dataclass(frozen=True)
@@ -655,7 +474,7 @@ def rollout_metrics(
     bad = [k for k, v in out.items() if isinstance(v, float) and math.isnan(v)]
     if bad:
         raise ValueError(f"metrics {bad} are NaN; check the inputs and the reference")
-    assert tuple(k for k in out if k not in _STATUS_KEYS) == keys
+    assert tuple(k for k in out if k not in STATUS_KEYS) == keys
     return out
 
 
@@ -748,52 +567,6 @@ def batch_metrics(
         )
         for k in range(b)
     ]
-
-
-def summarize(
-    runs: Sequence[Mapping[str, Any]], seed: int = 0, intervals: Sequence[str] = ("score",)
-) -> dict[str, Any]:
-    """Mean of each metric over the non-diverged runs, its spread as "KEY.std" (population
-    std, numpy's default), "n_runs" and "n_diverged".
-
-    A key with no numeric value among those runs gets None for both; a key with an `inf`
-    value (an unsettled run) gets mean and std `inf`. For each key of `intervals` with
-    finite values, "KEY.ci_low" and "KEY.ci_high": the 95 % bootstrap interval of the
-    mean (`bootstrap_interval` with `seed`). With "v_rms": "v_rms.pooled", the set's
-    budget (`pooled_v_rms`). With "settling_s": "settling_s.median" and
-    "settling_s.settled", the fraction of the runs whose settling time is finite.
-    """
-    runs = list(runs)
-    ok = [r for r in runs if not r.get("diverged", False)]
-    keys: dict[str, None] = {}
-    for r in runs:
-        keys.update(dict.fromkeys(k for k in r if k not in _STATUS_KEYS))
-    out: dict[str, Any] = {"n_runs": len(runs), "n_diverged": len(runs) - len(ok)}
-    extra: dict[str, Any] = {}
-    for key in keys:
-        values = np.array([r[key] for r in ok if r.get(key) is not None], dtype=float)
-        if values.size == 0:
-            mean = std = None
-        elif not np.isfinite(values).all():
-            if np.isnan(values).any():
-                raise ValueError(f"metric {key!r} has NaN values")
-            mean = std = math.inf
-        else:
-            mean, std = float(values.mean()), float(values.std())
-        out[key] = mean
-        out[f"{key}.std"] = std
-        finite = values.size > 0 and bool(np.isfinite(values).all())
-        if key in intervals:
-            low, high = bootstrap_interval(values, seed=seed) if finite else (None, None)
-            extra[f"{key}.ci_low"], extra[f"{key}.ci_high"] = low, high
-        if key == "v_rms":
-            extra["v_rms.pooled"] = pooled_v_rms(values) if finite else None
-        if key == "settling_s":
-            extra["settling_s.median"] = float(np.median(values)) if values.size else None
-            settled = float(np.mean(np.isfinite(values))) if values.size else None
-            extra["settling_s.settled"] = settled
-    out.update(extra)
-    return out
 
 
 def _shapes(shapes: np.ndarray | None, probe_shapes: np.ndarray | None) -> np.ndarray:

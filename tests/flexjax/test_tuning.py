@@ -29,6 +29,7 @@ from flexjax.tuning import (
     RobustBatch,
     WeightingTuning,
     build_batch,
+    controller_losses,
     make_loss,
     optimize,
     rollout_losses,
@@ -275,6 +276,21 @@ def test_shared_drive_batch(params, constants, emc):
     )
     np.testing.assert_allclose(losses, jax.jit(rollout_losses)(emc, own), rtol=1e-13)
     np.testing.assert_allclose(losses, losses[0], rtol=1e-13)  # zero tolerances: one plant
+
+
+def test_rollout_losses_is_the_summed_record_cost(emc, batch):
+    """The modal-feedback case of `controller_losses` (no effort given: the kernel's own
+    sum of the objective) is the sum of `record_cost` of one `rollout_batch`."""
+    robust, _ = batch
+    run = rollout_batch(robust.constants, robust.drive, modal_feedback, emc, emc.init_state(),
+                        robust.initial_state, record_cost, in_axes=robust.in_axes)  # fmt: skip
+    want = np.asarray(run.recorded).sum(-1)  # NumPy's summation order: to round-off
+    for got in (
+        rollout_losses(emc, robust),
+        controller_losses(modal_feedback, emc, emc.init_state(), robust),
+    ):
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-14, atol=0)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(jnp.sum(run.recorded, -1)))
 
 
 # --------------------------------------------------------------------------- the loop

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 
 from flexjax import PointToPoint
-from flexjax.control import emc_gains
-from flexjax.control.fir import FIR, fir_features, taps_from_relative
+from flexjax.control import emc_gains, modal_feedback
+from flexjax.control.fir import FIR, fir_features, fir_with_feedback, taps_from_relative
 from flexjax.geometry import HOME_POSE
 from flexjax.loop import SensorNoise
 from flexjax.plant import PlantState
 from flexjax.presets import PAPER_RATIOS, SIMULATION_WEIGHTING
-from flexjax.tuning import RobustBatch
+from flexjax.tuning import RobustBatch, controller_losses
 from train.harness import make_member_set, noise_keys, run_classical
 from train.harness.suite import _broadcast_plants
 from train.learners import fir_emc as tune_ff
@@ -76,6 +76,30 @@ def test_gradient_matches_central_differences(quick):
         numeric = (float(plus) - float(minus)) / (2 * h)
         assert abs(analytic) > 1e-6 * float(value)  # a direction that changes the loss
         assert abs(analytic - numeric) <= 1e-6 * abs(numeric), (analytic, numeric)
+
+
+def test_split_effort_sum_equals_the_kernels_objective(quick):
+    """The FIR + EMC loss with the effort term added outside the kernel (effort ·
+    T_c · Σ mean((V_a/V_ref)²), so that one compilation serves every effort) equals
+    `flexjax.tuning.controller_losses` with the kernel summing the whole objective on the
+    plant grid, member by member, at two efforts (float64 round-off)."""
+    _, _, problem = quick
+    data = problem.sets.data["train"]
+    p0 = problem.tuning.init(problem.base, 0.7)
+    fir, gains = problem.tuning.controller_params(p0, problem.canceller, problem.base,
+                                                  data.features)  # fmt: skip
+    axes = (FIR(taps=None, features=0, history=problem.tuning.history,
+                preview=problem.tuning.preview), None)  # fmt: skip
+    for effort in (0.1, 30.0):
+        weights = dataclasses.replace(problem.weights, effort=effort)
+        split = tune_ff.ff_emc_losses(p0, problem.tuning, problem.canceller, problem.base,
+                                      data, weights)  # fmt: skip
+        whole = controller_losses(
+            fir_with_feedback(modal_feedback), (fir, gains), (fir.init_state(), gains.init_state()),
+            data.batch, weights, controller_axes=axes, noise=data.noise,
+        )  # fmt: skip
+        assert np.all(np.asarray(whole) > 0)
+        np.testing.assert_allclose(np.asarray(split), np.asarray(whole), rtol=1e-12, atol=0)
 
 
 def _tiny_suite(suite):

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -60,7 +59,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexjax.constants import ModelConstants, model_constants
-from flexjax.control import modal_coordinates, modal_filter_matrix
+from flexjax.control import (
+    controlled_modes,
+    modal_coordinates,
+    modal_filter_matrix,
+    velocity_cutoff_hz,
+)
 from flexjax.drive import Drive, quasi_static, rigid_drive, sample_motion
 from flexjax.kinematics import JointMotion
 from flexjax.objective import ObjectiveWeights
@@ -129,14 +133,14 @@ class HarnessConfig:
         return PlantParams.timed(self.r_sim, self.dt, self.control_period, self.saturation)
 
     def controlled_modes(self, constants: ModelConstants) -> int:
+        """`r_ctrl`, or `flexjax.control.controlled_modes` at the control period."""
         if self.r_ctrl is not None:
             return self.r_ctrl
-        nyquist = 0.5 / self.control_period
-        below = int(np.sum(np.asarray(constants.omega[0]) / (2 * math.pi) < nyquist))
-        return max(1, min(3, below, constants.n_patches))
+        return controlled_modes(constants, self.control_period)
 
     def velocity_cutoff_hz(self) -> float:
-        return min(2000.0, 0.4 / self.control_period) if self.cutoff_hz is None else self.cutoff_hz
+        """`cutoff_hz`, or `flexjax.control.velocity_cutoff_hz` at the control period."""
+        return velocity_cutoff_hz(self.control_period) if self.cutoff_hz is None else self.cutoff_hz
 
 
 @dataclasses.dataclass

@@ -25,10 +25,9 @@ deterministic function of the parameters), the training and validation splits of
 spread, half the members disturbed; never a test member), early stopping on the
 validation loss (`flexjax.tuning.optimize`).
 
-`flexjax.tuning`'s loss carries one set of gains shared by every member; here each member
-also has its own plan (the features of its trajectory), so the loss is built here
-(`ff_emc_losses`: `flexjax.rollout_batch` with the features batched and the taps and
-gains shared); `flexjax.tuning` is unchanged.
+Each member has its own plan (the features of its trajectory) while the taps and gains
+are shared: `ff_emc_losses` is `flexjax.tuning.controller_losses` with the features
+batched (`controller_axes`).
 
 The tuned parameters are an artefact (`ARTEFACT`, `train/benchmark_sets/
 v1_tuned_ff_emc.json`), keyed by preview and effort and read back unless `retune`;
@@ -66,11 +65,17 @@ from flexjax.control.fir import (
 )
 from flexjax.control.modal import ModalGains, modal_feedback
 from flexjax.drive import sample_motion
-from flexjax.loop import Sample, SensorNoise
+from flexjax.loop import SensorNoise
 from flexjax.objective import ObjectiveWeights
 from flexjax.presets import SIMULATION_WEIGHTING
-from flexjax.rollout import rollout_batch
-from flexjax.tuning import EMCParams, EMCTuning, OptimizerConfig, RobustBatch, optimize
+from flexjax.tuning import (
+    EMCParams,
+    EMCTuning,
+    OptimizerConfig,
+    RobustBatch,
+    controller_losses,
+    optimize,
+)
 
 from ..files import write_json
 from ..harness import Classical, HarnessConfig, Suite, evaluate
@@ -228,14 +233,6 @@ def _controller_axes(tuning: FFEMCTuning) -> tuple[FIR, None]:
 
 
 @functools.cache
-def _record_split(voltage_ref_v: float) -> Callable[[Any, Sample], tuple[Array, Array]]:
-    """A rollout record (hashable, one per V_ref): the period's cost and the effort term's
-    rate per unit weight, mean((V_a / V_ref)²) (1/s, constant over the period)."""
-
-    def record(constants: Any, sample: Sample) -> tuple[Array, Array]:
-        return sample.cost, jnp.mean((sample.v_act / voltage_ref_v) ** 2)
-
-    return record
 
 
 def ff_emc_losses(
@@ -257,23 +254,12 @@ def ff_emc_losses(
     kernel sums the objective with effort 0 on the plant grid, and the effort term, whose
     applied voltage is held over each period, is added as effort · T_c · Σ_n
     mean((V_a,n / V_ref)²) — the kernel's own sum to round-off."""
-    effort = weights.effort if effort is None else effort
     fir, gains = tuning.controller_params(params, canceller, base, data.features)
-    batch = data.batch
-    in_axes = dict(batch.in_axes)
-    in_axes["controller_params"] = _controller_axes(tuning)
-    if data.noise is not None:
-        in_axes["noise"] = 0
-    result = rollout_batch(
-        batch.constants, batch.drive, fir_with_feedback(modal_feedback), (fir, gains),
-        (fir.init_state(), gains.init_state()), batch.initial_state,
-        _record_split(float(weights.voltage_ref_v)), in_axes=in_axes,
-        weights=dataclasses.replace(weights, effort=0.0), noise=data.noise,
-        checkpoint_every=checkpoint_every,
-    )  # fmt: skip
-    cost, unit_effort = result.recorded  # (B, N_c) each
-    period = batch.constants.dt * batch.constants.substeps
-    return jnp.sum(cost, axis=-1) + effort * period * jnp.sum(unit_effort, axis=-1)
+    return controller_losses(
+        fir_with_feedback(modal_feedback), (fir, gains), (fir.init_state(), gains.init_state()),
+        data.batch, weights, controller_axes=_controller_axes(tuning), noise=data.noise,
+        effort=weights.effort if effort is None else effort, checkpoint_every=checkpoint_every,
+    )
 
 
 def ff_emc_loss(

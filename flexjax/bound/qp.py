@@ -1,4 +1,5 @@
-"""The non-causal optimum per member: the bound of MODEL.md §7.
+"""The QP of one member: the bound of MODEL.md §7 at each effort weight, and its
+certified floor.
 
 For one member — its plant `constants`, its `drive` (the rigid forcing per plant step)
 and its initial state q₀ — and an effort weight e > 0, the bound is
@@ -35,20 +36,15 @@ loss_vib = Σ_l loss_l with, per link l and V_l ∈ R^{N_c m} (V_l[p m + k] = V[
 
 `quadratic` builds (H_l, g_l, c_l) exactly, from the project's own kernel:
 
-1. One control period of `control_step` (constant voltages, the member's forcing of
-   that period, the vibration-only weights) maps the sample state x_p = (q, q̇) of
-   link l (2r) and V_p (m) to x_{p+1} and to the period's cost C_p. It is run with the
-   other two links at rest and unforced (their cost is then exactly 0), so the cost
-   splits per link. The map is affine and C_p is quadratic in (x_p, V_p), so their
-   forward-mode derivatives (`jax.jacfwd`; the Hessian forward over forward) at the
-   uncontrolled trajectory x^f_p (a scan of the same map with V = 0 from q₀) are exact:
+1. The member's period maps (`flexjax.member_problem`): per link and control period p,
+   the exact affine map of `control_step` and its exact quadratic cost about the
+   uncontrolled trajectory x^f_p,
        x_{p+1} = x^f_{p+1} + Ā_p δx_p + B̄_p V_p,
        C_p = C^f_p + [gx_p; gv_p]ᵀ [δx_p; V_p] + ½ [δx_p; V_p]ᵀ [[Hxx, Hxv], [Hvx, Hvv]]_p [δx_p; V_p].
-   (Ā_p is the product of the period's k plant-step transitions. The trajectory enters
-   H only through β̇² in Ā_p, the explicit centrifugal term of `plant_step`, and
-   through the phase weights of the cost (the stop time): H barely depends on the
-   trajectory, but it is built exactly, per member, not shared. g and c carry the
-   rigid forcing and q₀.)
+   (The trajectory enters H only through β̇² in Ā_p and through the phase weights of
+   the cost: H barely depends on the trajectory, but it is built exactly, per member,
+   not shared. g and c carry the rigid forcing and q₀.) `MemberQP.n_values` and
+   `loss_vib_none` are the `MemberProblem`'s.
 2. With the response X_t = ∂x_t/∂V (2r × N_c m, causal: block p ≠ 0 only for t > p)
    and the backward recursions
        P_t = Hxx_t + Ā_tᵀ P_{t+1} Ā_t,   λ_t = gx_t + Ā_tᵀ λ_{t+1},   P_{N_c} = 0, λ_{N_c} = 0,
@@ -84,8 +80,8 @@ loss_vib(V) ≥ lower_k − e_k ΣV², and at any budget b (v_rms)
 
 the supporting lines L ≥ L_k − μ_k (s − s_k) of MODEL.md §7 with s = ΣV², μ_k = e_k and
 L_k + e_k s_k = lower_k. (Linear interpolation between sweep points would lie above the
-front.) For a set (`set_floor`) the same holds for the mean score against the pooled
-budget.
+front.) For a set (`flexjax.bound.sweep.set_floor`) the same holds for the mean score
+against the pooled budget.
 
 Scope: the feasible set is voltages held per control period of `constants` (the
 comparison's T_c) on the member's plant, with noise-free knowledge of everything; no
@@ -93,21 +89,15 @@ clip and no penalty. The QP algebra runs in float64 NumPy; the per-period maps a
 computed in the dtype of `constants` (float32 members are exact only to float32). The
 library never changes JAX's configuration: enable x64 for reference-quality bounds.
 
-Cache: `bound_front(..., cache_dir=path)` stores each front as one `.npz` named by a
-SHA-256 of the member's arrays (every leaf of the constants, the drive, the initial
-state), the effort list, the weights, V_sat, the dtype and this module's version,
-written atomically (temporary file, then rename). No cache unless a folder is given.
+The sweep of a set over efforts and the disk cache are `flexjax.bound.sweep` and
+`flexjax.bound.cache`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -115,30 +105,25 @@ import numpy as np
 from jax import Array
 
 from flexjax.constants import ModelConstants
-from flexjax.control.open_loop import constant_voltage
 from flexjax.drive import Drive
-from flexjax.loop import LoopState, Measurement, control_step
+from flexjax.loop import Measurement
+from flexjax.member_problem import MemberProblem, member_problem
 from flexjax.objective import DEFAULT_WEIGHTS, ObjectiveWeights
-from flexjax.plant import Plant, PlantState
+from flexjax.plant import PlantState
 from flexjax.rollout import record_cost, rollout
 
 __all__ = [
+    "N_LINKS",
     "BoxSolution",
+    "Eigen",
     "Front",
     "MemberQP",
-    "SetFloor",
-    "bound_front",
-    "bound_set",
-    "member_key",
+    "as_efforts",
     "quadratic",
-    "period_maps",
     "replay_loss_vib",
-    "set_efforts",
-    "set_floor",
     "voltage_schedule",
 ]
 
-VERSION = "flexjax.bound/1"
 N_LINKS = 3
 
 
@@ -192,72 +177,16 @@ def _full_to_links(v: np.ndarray) -> np.ndarray:
     return v.swapaxes(-3, -2).reshape(v.shape[:-3] + (links, n_samples * m))
 
 
-@functools.partial(jax.jit, static_argnames=("weights",))
-def period_maps(
-    constants: ModelConstants, drive: Drive, q0: Array, v0: Array, weights: ObjectiveWeights
-) -> tuple[Array, Array, Array, Array]:
-    """Per link and period, the exact affine state map and quadratic cost of one control
-    period of `control_step` about the uncontrolled trajectory (module docstring, 1.), from
-    the state (q0, v0) (3, r) each; also the discrete model of `flexjax.control.lqg`.
-
-    Returns arrays with leading axes (N_c, 3): jac (2r, 2r + m), cost (), grad (2r + m),
-    hess (2r + m, 2r + m)."""
-    plant = Plant.of(constants)
-    dtype = constants.omega.dtype
-    r = constants.omega.shape[-1]
-    m = constants.actuator_matrix.shape[-2]
-    k = constants.substeps
-    n_samples = drive.dq.shape[0] // k
-    forcing = jax.tree.map(lambda x: x.reshape(n_samples, k, *x.shape[1:]), drive)
-    t0 = jnp.zeros((), dtype)
-
-    def period(link: int, z: Array, f: Drive) -> tuple[Array, Array]:
-        mask = (jnp.arange(N_LINKS) == link).astype(dtype)  # (3,)
-        x, volts = z[: 2 * r], z[2 * r :]
-        state = PlantState(q=mask[:, None] * x[:r], q_dot=mask[:, None] * x[r:])
-        f = f.replace(dq=f.dq * mask[None, :, None], dv=f.dv * mask[None, :, None])
-        loop = LoopState(plant=state, controller=None)
-        params = mask[:, None] * volts  # (3, m)
-        nxt, sample = control_step(plant, constant_voltage, params, loop, f, t0, None, weights)
-        return jnp.concatenate([nxt.plant.q[link], nxt.plant.q_dot[link]]), sample.cost
-
-    zeros_v = jnp.zeros((m,), dtype)
-    out = []
-    for link in range(N_LINKS):
-
-        def free(x, f, link=link):
-            x_next, _ = period(link, jnp.concatenate([x, zeros_v]), f)
-            return x_next, x
-
-        x0 = jnp.concatenate([q0[link], v0[link]])
-        _, xs = jax.lax.scan(free, x0, forcing)  # (N_c, 2r) the uncontrolled sample states
-
-        def linearise(x, f, link=link):
-            z = jnp.concatenate([x, zeros_v])
-            jac = jax.jacfwd(lambda z: period(link, z, f)[0])(z)
-            cost_of = lambda z: period(link, z, f)[1]  # noqa: E731
-            cost, grad = jax.value_and_grad(cost_of)(z)
-            # Forward over forward: with jaxlib 0.10.2 on CPU, `jax.hessian` (forward over
-            # reverse) of this function, vmapped over ≥ 32 periods and jitted, returns
-            # wrong (zero) rows in float32. `quadratic(check=True)` guards against any such
-            # miscompilation by a replay through the rollout.
-            return jac, cost, grad, jax.jacfwd(jax.jacfwd(cost_of))(z)
-
-        out.append(jax.vmap(linearise)(xs, forcing))
-    return tuple(jnp.stack(parts, axis=1) for parts in zip(*out, strict=True))
-
-
-def _assemble(jac, cost, grad, hess, r: int, m: int):
+def _assemble(problem: MemberProblem):
     """H (3, n, n), g (3, n), c (3,) from the period maps (module docstring, 2.)."""
-    jac, grad, hess = (np.asarray(a, np.float64) for a in (jac, grad, hess))
-    cost = np.asarray(cost, np.float64)
-    s = 2 * r
-    n_samples = jac.shape[0]
+    a_bar, b_bar = problem.a, problem.b  # (N_c, 3, s, s), (N_c, 3, s, m)
+    s = a_bar.shape[-1]
+    m = problem.n_patches
+    n_samples = problem.n_samples
     n = n_samples * m
-    a_bar, b_bar = jac[..., :s], jac[..., s:]  # (N_c, 3, s, s), (N_c, 3, s, m)
-    hess = 0.5 * (hess + np.swapaxes(hess, -1, -2))
+    hess = problem.hess
     hxx, hxv, hvv = hess[..., :s, :s], hess[..., :s, s:], hess[..., s:, s:]
-    gx, gv = grad[..., :s], grad[..., s:]
+    gx, gv = problem.grad[..., :s], problem.grad[..., s:]
     a_t = np.swapaxes(a_bar, -1, -2)
 
     p_next = np.zeros((N_LINKS, s, s))
@@ -288,7 +217,7 @@ def _assemble(jac, cost, grad, hess, r: int, m: int):
         upper = np.triu(hessian[link])
         hessian[link] = upper
         hessian[link] += np.triu(upper, 1).T
-    return hessian, gradient, cost.sum(axis=0)
+    return hessian, gradient, problem.cost.sum(axis=0)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -319,22 +248,31 @@ class MemberQP:
     V_l ∈ R^{n}, n = N_c m, V_l[p m + k] = V[p, l, k] for the voltages V (N_c, 3, m).
     """
 
+    problem: MemberProblem  # the member's period maps, which H, g, c are assembled from
     hessian: np.ndarray  # (3, n, n) H_l, symmetric positive semi-definite
     gradient: np.ndarray  # (3, n) g_l
     constant: np.ndarray  # (3,) c_l = loss_l(0); Σ c_l = loss_vib of no control
-    n_samples: int  # N_c
-    n_patches: int  # m
     v_saturation: float  # V_sat of the member's constants, V
 
     @property
+    def n_samples(self) -> int:
+        """N_c."""
+        return self.problem.n_samples
+
+    @property
+    def n_patches(self) -> int:
+        """m."""
+        return self.problem.n_patches
+
+    @property
     def n_values(self) -> int:
-        """n = 3 m N_c: the number of voltage values; ΣV² = n v_rms²."""
-        return N_LINKS * self.n_patches * self.n_samples
+        """n = 3 m N_c: the number of voltage values; ΣV² = n v_rms² (`MemberProblem`)."""
+        return self.problem.n_values
 
     @property
     def loss_vib_none(self) -> float:
-        """loss_vib at V = 0 (no control)."""
-        return float(self.constant.sum())
+        """loss_vib at V = 0 (no control, `MemberProblem.loss_vib_none`)."""
+        return self.problem.loss_vib_none
 
     def to_links(self, voltages) -> np.ndarray:
         """(..., N_c, 3, m) → (..., 3, n)."""
@@ -542,7 +480,7 @@ class MemberQP:
         optimum; where it exceeds V_sat (and `box`), the box QP (`solve_box`). With
         `box=False` the points are the unconstrained optimum (a lower bound of the boxed
         one, not necessarily feasible)."""
-        efforts = _efforts(efforts)
+        efforts = as_efforts(efforts)
         v_sat = self.v_saturation if v_saturation is None else float(v_saturation)
         k = efforts.size
         loss = np.empty(k)
@@ -586,7 +524,8 @@ def _projected_norm(grad: np.ndarray, v: np.ndarray, v_sat: float) -> float:
     return float(np.linalg.norm(pg))
 
 
-def _efforts(efforts) -> np.ndarray:
+def as_efforts(efforts) -> np.ndarray:
+    """`efforts` as a (K,) float64 array of finite values > 0 (K ≥ 1); raises otherwise."""
     e = np.atleast_1d(np.asarray(efforts, dtype=np.float64))
     if e.ndim != 1 or e.size == 0 or not np.all(np.isfinite(e) & (e > 0)):
         raise ValueError(f"efforts must be a non-empty list of finite values > 0, got {efforts!r}")
@@ -617,29 +556,13 @@ def quadratic(
 
     Returns a `MemberQP` with H (3, n, n), g (3, n), c (3,), n = N_c m.
     """
-    k = constants.substeps
-    n_steps = drive.dq.shape[0]
-    if constants.omega.ndim != 2:
-        raise ValueError(
-            f"constants must be one plant (omega (3, r)), got omega {constants.omega.shape}"
-        )
-    if drive.dq.ndim != 3 or n_steps % k:
-        raise ValueError(
-            f"drive must be one member's, (N, 3, r) with N a multiple of {k}, got {drive.dq.shape}"
-        )
-    state = PlantState.zeros(constants) if initial_state is None else initial_state
-    r = constants.omega.shape[-1]
-    m = constants.actuator_matrix.shape[-2]
-    jac, cost, grad, hess = period_maps(
-        constants, drive, jnp.asarray(state.q), jnp.asarray(state.q_dot), weights.vibration_only()
-    )
-    hessian, gradient, constant = _assemble(jac, cost, grad, hess, r, m)
+    problem = member_problem(constants, drive, initial_state, weights)
+    hessian, gradient, constant = _assemble(problem)
     qp = MemberQP(
+        problem=problem,
         hessian=hessian,
         gradient=gradient,
         constant=constant,
-        n_samples=n_steps // k,
-        n_patches=m,
         v_saturation=float(constants.v_saturation),
     )
     if check:
@@ -665,7 +588,7 @@ def _check_against_rollout(qp: MemberQP, constants, drive, initial_state, weight
 
 
 # ---------------------------------------------------------------------------------------
-# fronts and floors
+# the front of a member: the optimum at several efforts
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -721,186 +644,3 @@ class Front:
             **kw, loss_vib_none=float(arrays["loss_vib_none"]), n_values=int(arrays["n_values"]),
             v_saturation=float(arrays["v_saturation"]), cached=cached,
         )  # fmt: skip
-
-
-def _hash_tree(digest, name: str, tree) -> None:
-    digest.update(f"<{name}>".encode())
-    if tree is None:
-        digest.update(b"None")
-        return
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
-    digest.update(str(treedef).encode())
-    for path, leaf in leaves:
-        a = np.asarray(leaf)
-        digest.update(f"{jax.tree_util.keystr(path)}:{a.dtype.str}:{a.shape}".encode())
-        digest.update(np.ascontiguousarray(a).tobytes())
-
-
-def member_key(
-    constants: ModelConstants,
-    drive: Drive,
-    initial_state: PlantState | None,
-    efforts,
-    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
-    v_saturation: float | None = None,
-    box: bool = True,
-) -> str:
-    """The cache key of a front: a SHA-256 of every leaf of the constants (and the static
-    dt, substeps), the drive, the initial state, the efforts, the vibration weights,
-    V_sat, `box`, the dtype and `VERSION`."""
-    digest = hashlib.sha256(VERSION.encode())
-    _hash_tree(digest, "constants", constants)
-    _hash_tree(digest, "drive", drive)
-    _hash_tree(digest, "initial_state", initial_state)
-    digest.update(_efforts(efforts).tobytes())
-    digest.update(repr(weights.vibration_only()).encode())
-    digest.update(repr((v_saturation, bool(box), str(constants.omega.dtype))).encode())
-    return digest.hexdigest()
-
-
-def _save_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def bound_front(
-    constants: ModelConstants,
-    drive: Drive,
-    initial_state: PlantState | None,
-    efforts: Sequence[float],
-    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
-    cache_dir: str | os.PathLike | None = None,
-    *,
-    v_saturation: float | None = None,
-    box: bool = True,
-    qp: MemberQP | None = None,
-) -> Front:
-    """The member's front: the bound at every effort e_k (module docstring).
-
-    Args:
-        constants, drive, initial_state, weights: the member (`quadratic`).
-        efforts: (K,) effort weights e_k > 0 (1/V²) on ΣV².
-        cache_dir: a folder for the disk cache (None: no cache). A front is read back
-            only if every member array, the efforts, the weights and V_sat match.
-        v_saturation: the box (V; None: `constants.v_saturation`). The rollout clips at
-            `constants.v_saturation`: a larger box gives voltages that do not replay.
-        box: enforce |V| ≤ V_sat (False: the unconstrained optimum at every e, which
-            lower-bounds the boxed one but may exceed V_sat).
-        qp: the member's `quadratic` when already built (it must be of these inputs).
-
-    Returns a `Front`: per e_k loss_vib, ΣV², v_rms, v_peak, the voltages (K, N_c, 3, m),
-    the certified `lower` bound and the KKT residual; `floor_at(budget)`.
-    """
-    path = None
-    if cache_dir is not None:
-        key = member_key(constants, drive, initial_state, efforts, weights, v_saturation, box)
-        path = Path(cache_dir) / f"front-{key[:40]}.npz"
-        if path.exists():
-            try:
-                with np.load(path) as data:
-                    return Front.from_arrays(data, cached=True)
-            except (OSError, ValueError, KeyError):
-                pass  # unreadable: recompute and overwrite
-    qp = quadratic(constants, drive, initial_state, weights) if qp is None else qp
-    front = qp.front(efforts, v_saturation=v_saturation, box=box)
-    if path is not None:
-        _save_atomic(path, front.to_arrays())
-    return front
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class SetFloor:
-    """The floor of a set's mean score against its pooled budget (module docstring).
-
-    Sweep point k: each member i at effort e_ik = μ_k loss_vib_none,i / n_i
-    (`set_efforts`); score = mean_i loss_vib_ik / loss_vib_none,i; budget = the pooled
-    v_rms, sqrt(mean_i v_rms_ik²); lower = mean_i lower_ik / loss_vib_none,i, so that any
-    set of box-feasible voltages with pooled budget b has a mean score ≥ lower_k − μ_k b².
-    """
-
-    multipliers: np.ndarray  # (K,) μ_k, 1/V² (on the pooled mean square b²)
-    score: np.ndarray  # (K,)
-    budget: np.ndarray  # (K,) pooled v_rms, V
-    lower: np.ndarray  # (K,)
-    v_peak: np.ndarray  # (K,) max over the members, V
-
-    def floor_at(self, budget) -> np.ndarray | float:
-        """The certified floor of the mean score at pooled budget `budget` (V, any shape):
-        max(0, max_k (lower_k − μ_k b²))."""
-        b = np.asarray(budget, dtype=np.float64)
-        out = np.maximum(0.0, np.max(self.lower - self.multipliers * b[..., None] ** 2, axis=-1))
-        return float(out) if out.ndim == 0 else out
-
-
-def set_efforts(multipliers, loss_vib_none, n_values) -> np.ndarray:
-    """Member efforts (B, K) of the set sweep: e_ik = μ_k loss_vib_none,i / n_i.
-
-    Minimising loss_vib_i + e_ik ΣV_i² for every member minimises the set's
-    mean score + μ_k × pooled mean square (mean_i v_rms_i²). For members of one
-    duration (n_i = n) these are MODEL.md §7's weights e·loss_vib_none,i with e = μ/n.
-    """
-    mu = _efforts(multipliers)
-    none = np.asarray(loss_vib_none, dtype=np.float64).reshape(-1)
-    n = np.broadcast_to(np.asarray(n_values, dtype=np.float64), none.shape)
-    if not np.all(np.isfinite(none) & (none > 0)):
-        raise ValueError(f"loss_vib_none must be finite and > 0, got {loss_vib_none!r}")
-    return mu[None, :] * (none / n)[:, None]
-
-
-def set_floor(fronts: Sequence[Front], loss_vib_none=None) -> SetFloor:
-    """The set floor from member fronts swept at `set_efforts` (checked: every member's
-    e_ik n_i / loss_vib_none,i must give the same μ_k). `loss_vib_none` (B,) defaults to
-    each front's own uncontrolled loss_vib."""
-    if not fronts:
-        raise ValueError("set_floor needs at least one front")
-    none = np.asarray(
-        [f.loss_vib_none for f in fronts] if loss_vib_none is None else loss_vib_none, np.float64
-    )
-    if none.shape != (len(fronts),):
-        raise ValueError(f"loss_vib_none must have one value per front, got shape {none.shape}")
-    mus = np.stack([f.efforts * f.n_values / l0 for f, l0 in zip(fronts, none, strict=True)])
-    mu = mus.mean(axis=0)
-    if not np.allclose(mus, mu, rtol=1e-9, atol=0):
-        raise ValueError(
-            "the fronts were not swept at one set multiplier (efforts e_ik must be "
-            "μ_k loss_vib_none,i / n_i: use set_efforts)"
-        )
-    score = np.mean([f.loss_vib / l0 for f, l0 in zip(fronts, none, strict=True)], axis=0)
-    lower = np.mean([f.lower / l0 for f, l0 in zip(fronts, none, strict=True)], axis=0)
-    budget = np.sqrt(np.mean([f.v_rms**2 for f in fronts], axis=0))
-    peak = np.max([f.v_peak for f in fronts], axis=0)
-    return SetFloor(multipliers=mu, score=score, budget=budget, lower=lower, v_peak=peak)
-
-
-def bound_set(
-    members: Sequence[tuple[ModelConstants, Drive, PlantState | None]],
-    multipliers: Sequence[float],
-    weights: ObjectiveWeights = DEFAULT_WEIGHTS,
-    cache_dir: str | os.PathLike | None = None,
-    *,
-    v_saturation: float | None = None,
-    box: bool = True,
-) -> tuple[SetFloor, list[Front]]:
-    """The set floor of `members` ((constants, drive, initial_state) each) at the set
-    multipliers μ_k (`set_efforts`), and the member fronts. Each member's uncontrolled
-    loss_vib comes from a rollout of zero volts (`replay_loss_vib`), so that the efforts,
-    and with them the cache keys, are known before any QP is built."""
-    fronts = []
-    for constants, drive, state in members:
-        n_c = drive.dq.shape[0] // constants.substeps
-        m = constants.actuator_matrix.shape[-2]
-        zeros = jnp.zeros((n_c, N_LINKS, m), constants.omega.dtype)
-        none = replay_loss_vib(constants, drive, zeros, state, weights)
-        efforts = set_efforts(multipliers, [none], N_LINKS * m * n_c)[0]
-        front = bound_front(constants, drive, state, efforts, weights, cache_dir,
-                            v_saturation=v_saturation, box=box)  # fmt: skip
-        fronts.append(dataclasses.replace(front, loss_vib_none=none))
-    return set_floor(fronts), fronts
