@@ -39,7 +39,6 @@ v1_tuned_ff_emc.json`), keyed by preview and effort and read back unless `retune
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import time
@@ -230,9 +229,6 @@ class TuningData:
 def _controller_axes(tuning: FFEMCTuning) -> tuple[FIR, None]:
     """in_axes of (FIR, gains): the features per member, the taps and gains shared."""
     return (FIR(taps=None, features=0, history=tuning.history, preview=tuning.preview), None)
-
-
-@functools.cache
 
 
 def ff_emc_losses(
