@@ -38,6 +38,7 @@ from tests.flexjax._reference import (
 from train import harness as H
 from train.benchmark import __main__ as benchmark
 from train.benchmark.candidates import classical_candidates
+from train.harness.suite import _residual_periods
 from train.learners import emc as tune
 from train.learners import sb3 as rl
 from train.learners.emc import TUNING_SEED
@@ -385,7 +386,7 @@ def test_every_benchmark_stop_falls_on_a_control_sample():
         assert np.all((since >= 0).all(axis=2) == (since >= 0).any(axis=2)), s.name
         t = np.arange(s.n_samples) * suite.params.control_period
         by_grid = t[None, :] >= s.motion_end_s[:, None]
-        np.testing.assert_array_equal(H._residual_periods(suite, s), by_grid)
+        np.testing.assert_array_equal(_residual_periods(suite, s), by_grid)
         samples = s.motion_end_s / suite.params.control_period
         np.testing.assert_allclose(samples, np.round(samples), rtol=0, atol=1e-9)
 
