@@ -39,7 +39,7 @@ def small():
     base = evaluate(suite, {}, keep_records=True)
     none = np.asarray([m["loss_vib"] for m in base.runs["none"]["point_to_point"]])
     set_floor, member_fronts = floor.set_bounds(suite, "point_to_point", none, None, MULTIPLIERS)
-    bounds = {"point_to_point": (set_floor, member_fronts, none)}
+    bounds = {"point_to_point": floor.SetBound(set_floor, member_fronts, none)}
     return suite, base, bounds
 
 
