@@ -61,6 +61,8 @@ from flexjax.presets import (
 )
 from flexjax.rollout import rollout
 
+from .files import finite_value
+
 __all__ = [
     "DEFAULT_OUT",
     "PAPER",
@@ -635,12 +637,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _json_value(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return "inf" if value > 0 else "-inf" if value < 0 else "nan"
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run both cases and the sweep; write figures, table.md and (with --json) JSON."""
     args = build_parser().parse_args(argv)
@@ -687,7 +683,7 @@ def main(argv: list[str] | None = None) -> int:
                 "velocity": "ideal",
                 "dtype": "float64",
             },
-            "rows": [{k: _json_value(v) for k, v in r.items()} for r in rows],
+            "rows": [{k: finite_value(v) for k, v in r.items()} for r in rows],
             "figures": [str(p) for p in figures],
             "runtime_s": elapsed,
         }

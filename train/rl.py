@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import jax
 
+from .files import read_json
 from .learners.sb3 import ALGOS, export_agent, train
 
 # ----------------------------------------------------------------------------------- CLI
@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    metrics = json.loads((run / "metrics.json").read_text())
+    metrics = read_json(run / "metrics.json", "the run's metrics")
     print(
         f"{args.algo}: {metrics['timesteps']} steps in {metrics['wall_time_s']:.0f} s "
         f"({metrics['steps_per_s']:.0f} steps/s); held-out mean return "

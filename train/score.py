@@ -31,7 +31,7 @@ from flexjax.control import no_control
 from flexjax.presets import SIMULATION_WEIGHTING
 
 from .benchmark.families import lambda_candidate
-from .benchmark.score import ActFn, _reference, score
+from .benchmark.score import ActFn, _one_line, _reference, score
 from .harness import (
     Classical,
     Policy,
@@ -83,7 +83,10 @@ def _load(spec: str) -> Callable[[Suite], Classical | Policy | ActFn]:
         return lambda _: target  # act(obs)
 
     def make(suite: Suite) -> Classical | Policy | ActFn:
-        made = target(suite) if required else target()
+        try:
+            made = target(suite) if required else target()
+        except Exception as error:  # the factory's own code: say whose
+            raise ValueError(f"--policy {spec!r}: the factory raised {_one_line(error)}") from error
         if not (isinstance(made, (Classical, Policy)) or callable(made)):
             raise ValueError(f"--policy {spec!r}: the factory returned {type(made).__name__}, "
                              "not a Classical, a Policy or a callable act(obs)")  # fmt: skip
@@ -112,17 +115,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Score the candidate and print its table: 0, or 2 with a one-line error naming what
+    is wrong (the candidate, a drifted suite, an unreadable or missing committed file)."""
     args = build_parser().parse_args(argv)
 
     jax.config.update("jax_enable_x64", True)  # a script may; the library never does
     log = lambda message: print(message, file=sys.stderr, flush=True)  # noqa: E731
     try:
         make = functools.partial(_builtin, args.builtin) if args.builtin else _load(args.policy)
-        suite, _, _ = _reference(args.quick, float(args.noise))
+        suite, _, _ = _reference(args.quick, float(args.noise), log)
         candidate = make(suite)
         name = args.name or args.builtin or args.policy
         table = score(candidate, quick=args.quick, sensor_noise=args.noise, name=name, log=log)
-    except (ValueError, TypeError) as error:
+    except (ValueError, TypeError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(

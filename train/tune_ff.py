@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 
 from .benchmark import families, testset
+from .files import FileFormatError, array_value
 from .harness import HarnessConfig, make_suite
 from .learners.fir_emc import (
     FF_EFFORTS,
@@ -18,7 +19,6 @@ from .learners.fir_emc import (
     PROFILES,
     TuningCache,
     _budgets,
-    _plain,
     _tuned_entries,
     load_artefact,
     tuned_ff_emc_candidates,
@@ -47,8 +47,13 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_enable_x64", True)
     log = lambda *a: print(*a, file=sys.stderr, flush=True)  # noqa: E731
     t0 = time.perf_counter()
-    suite = tuning_suite()
     artefact = Path(args.artefact)
+    try:
+        load_artefact(artefact)  # an unreadable artefact stops here, before any tuning
+    except FileFormatError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    suite = tuning_suite()
     cache = TuningCache()
     for preview in args.previews:
         _tuned_entries(suite, preview, args.efforts, args.profile, artefact, args.retune,
@@ -82,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                 if v["v_rms_pooled"] is not None
             )
             print(f"{name}: {cells}")
-        print(json.dumps(budgets, indent=1, default=_plain))
+        print(json.dumps(budgets, indent=1, default=array_value))
     return 0
 
 

@@ -44,7 +44,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from ..files import write_text
+from ..files import FileFormatError, write_text
 from ..harness import HarnessConfig, evaluate, make_suite
 from ..learners import fir_emc as tune_ff
 from ..learners.sb3 import train
@@ -106,7 +106,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark (module docstring): 0, or 2 with a one-line error for a bad
+    option, a suite that drifted from the frozen test set, a missing file, or an
+    unreadable committed or input file (`train.files.FileFormatError`: the frozen test
+    set, the bound's committed cache, the tuned artefacts, an agent's config.json or
+    metrics.json). Nothing is written over a committed file; an unreadable cache in
+    `--out` is moved aside and rebuilt (`train.benchmark.floor`)."""
     args = build_parser().parse_args(argv)
+    try:
+        return _run(args, argv)
+    except (FileFormatError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace, argv: list[str] | None) -> int:
     if args.devices:
         flags = os.environ.get("XLA_FLAGS", "")
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={args.devices}"
@@ -127,7 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     suite = make_suite(config)
     frozen = args.seed == 0
     if frozen:  # the default members are the frozen test set: refuse any drift
-        checked = testset.check(suite)
+        try:
+            checked = testset.check(suite)
+        except (ValueError, OSError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
         log(f"members match the frozen test set {testset.CURRENT}: {checked}")
     candidates = classical_candidates(suite)
     tuning, tuned_family = None, {}

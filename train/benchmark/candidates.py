@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -12,9 +11,11 @@ from flexjax.control import no_control
 from flexjax.presets import SIMULATION_WEIGHTING
 from flexjax.trajectories import check_disjoint, trajectory_hash
 
+from ..files import read_json
 from ..harness import Classical, Policy
 from ..harness.designs import lambda_family
 from ..learners.emc import PROFILES, TUNING_SEED, split_trajectories
+from ..learners.fir_emc import load_artefact
 from ..learners.sb3 import load_policy
 from .learned import seed_dirs
 
@@ -49,7 +50,9 @@ def rl_candidates(
     agents: Mapping[str, Sequence[Path]], log: Callable[[str], None] = print
 ) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
     """Harness policies of the saved agents (algo → one per seed) and their training
-    metadata (algo → per seed {"path", "config", "metrics"})."""
+    metadata (algo → per seed {"path", "config", "metrics"}; "metrics" None without a
+    metrics.json). An unreadable config.json or metrics.json raises
+    `train.files.FileFormatError` naming it."""
 
     out, meta = {}, {}
     for algo, paths in agents.items():
@@ -61,7 +64,8 @@ def rl_candidates(
             meta[algo].append({
                 "path": str(path),
                 "config": loaded.config,
-                "metrics": json.loads(metrics_path.read_text()) if metrics_path.is_file() else None,
+                "metrics": read_json(metrics_path, "the agent's training metrics")
+                if metrics_path.is_file() else None,
             })  # fmt: skip
         log(
             f"loaded {algo}: {len(paths)} seed(s) from {paths[0].parent if len(paths) > 1 else paths[0]}"
@@ -96,10 +100,14 @@ def check_test_members_unseen(
 def check_artefact_unseen(suite: Any, artefact: Path) -> int:
     """Raise ValueError if a trajectory that `train.tune_ff`'s artefact records as tuned
     on (its entries' training and validation content hashes) is a test member of
-    `suite`. Returns the number of distinct hashes checked."""
+    `suite`. Returns the number of distinct hashes checked. Raises FileNotFoundError
+    without the file and `train.files.FileFormatError` if it is unreadable
+    (`train.learners.fir_emc.load_artefact`)."""
 
-    data = json.loads(Path(artefact).read_text())
-    seen = {h for entries in data.get("previews", {}).values() for entry in entries.values()
+    if not Path(artefact).is_file():
+        raise FileNotFoundError(f"no tuned FIR feedforward + EMC artefact at {artefact}")
+    previews = load_artefact(Path(artefact))
+    seen = {h for entries in previews.values() for entry in entries.values()
             for hashes in entry["tuning"]["trajectory_hashes"].values() for h in hashes}  # fmt: skip
     test = {trajectory_hash(t) for s in suite.sets for t in s.trajectories}
     shared = seen & test

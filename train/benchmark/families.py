@@ -23,7 +23,6 @@ bound's floor does near 0.03–0.1 V.
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -46,7 +45,7 @@ from flexjax.control.horizon import (
 from flexjax.control.lqg import LQGState, lqg, lqg_model, lqg_params, plan_forcing
 from flexjax.presets import SIMULATION_WEIGHTING
 
-from ..files import write_json
+from ..files import array_value, expect, read_json, write_json
 from ..harness import Classical
 from ..harness.designs import lambda_candidate
 from ..learners.emc import tune_emc
@@ -314,17 +313,27 @@ def tuned_path(version: str) -> Path:
     return SETS / f"{version}_tuned_emc.json"
 
 
+TUNED_FORMAT = "flexjax-tuned-emc"
+_TUNED_FIELDS = ("profile", "g_q", "g_v", "tuning")
+
+
+def _validate_tuned(payload: dict[str, Any]) -> None:
+    for key, entry in expect(payload["efforts"], dict, "efforts").items():
+        where = f"efforts[{key!r}]"
+        expect(entry, dict, where, _TUNED_FIELDS)
+        for name in ("g_q", "g_v"):
+            expect(entry[name], list, f"{where}.{name}")
+        expect(entry["tuning"], dict, f"{where}.tuning")
+
+
 def load_tuned(path: Path) -> dict[str, Any]:
-    """The artefact's entries (effort as text → {"g_q", "g_v", "tuning"}), {} if absent."""
+    """The artefact's entries (effort as text → {"profile", "g_q", "g_v", "tuning"}), {}
+    if absent. Raises `train.files.FileFormatError` naming the file and the problem if it
+    is not such an artefact (not JSON, another format tag, an entry or field missing)."""
     if not path.is_file():
         return {}
-    return json.loads(path.read_text()).get("efforts", {})
-
-
-def _plain(value: Any) -> Any:
-    """JSON for NumPy and JAX values in a tuning summary."""
-    array = np.asarray(value)
-    return array.item() if array.ndim == 0 else array.tolist()
+    return read_json(path, "the tuned EMC gains", tag=TUNED_FORMAT, fields=("efforts",),
+                     validate=_validate_tuned)["efforts"]  # fmt: skip
 
 
 def tuned_candidates(
@@ -339,7 +348,9 @@ def tuned_candidates(
 ) -> tuple[dict[float, Any], dict[str, Any]]:
     """Tuned EMC at each effort weight: effort → `train.harness.Classical`, and the
     tuning summaries. Gains are read from `artefact` unless `retune` or missing there;
-    tuned ones are written (with those read) to `write` (None: `artefact`)."""
+    tuned ones are written (with those read) to `write` (None: `artefact`). An unreadable
+    `artefact` raises `train.files.FileFormatError` (`load_tuned`) before anything is
+    tuned or written."""
 
     stored = {} if retune or artefact is None else load_tuned(artefact)
     entries, out = {}, {}
@@ -369,5 +380,5 @@ def tuned_candidates(
         out[float(effort)] = dataclasses.replace(start, params=params, state=params.init_state())
     target = artefact if write is None else write
     if target is not None and entries != stored:
-        write_json(target, {"format": "flexjax-tuned-emc", "efforts": entries}, default=_plain)
+        write_json(target, {"format": TUNED_FORMAT, "efforts": entries}, default=array_value)
     return out, {k: v["tuning"] for k, v in entries.items()}

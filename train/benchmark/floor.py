@@ -18,12 +18,19 @@ plant), under a conditions key (the multipliers, the vibration weights, V_sat, t
 timing, `flexjax.bound.VERSION`); a member not in the file is solved by `flexjax.bound`
 and written back (atomically). Keying on the member id rather than on the raw arrays
 keeps the cache valid across batch sizes, whose round-off differs in the last bits.
+
+The committed cache (a file under `train.files.ARTEFACTS`) is read-only unless
+`rebuild`: a member missing there is solved and used but not written (a log line says
+so; `python -m train.floor --rebuild` writes it), and an unreadable one stops the run
+with a `train.files.FileFormatError` naming it. Any other cache file (e.g. one in a
+benchmark's `--out` folder), or the committed one with `rebuild`, is a cache: an
+unreadable file is moved aside (`train.files.move_aside`, its bytes kept), the log says
+so, and the fronts are rebuilt into a fresh file.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -35,7 +42,16 @@ import numpy as np
 from flexjax.bound import VERSION, Front, SetFloor, bound_front, set_efforts, set_floor
 from flexjax.metrics import bound_fraction
 
-from ..files import write_json
+from ..files import (
+    FileFormatError,
+    InvalidValue,
+    expect,
+    is_committed,
+    move_aside,
+    read_json,
+    restore_hint,
+    write_json,
+)
 from .testset import SETS
 
 # μ_k of the set sweep, 1/V² on the pooled mean square: the slope of the floor runs from
@@ -44,6 +60,7 @@ MULTIPLIERS = np.logspace(-4.0, 3.0, 29)
 _FORMAT = "flexjax-bound-cache/1"
 _FIELDS = ("efforts", "loss_vib", "sum_sq", "v_rms", "v_peak", "objective", "lower", "kkt",
            "n_active")  # fmt: skip
+_SCALARS = ("loss_vib_none", "n_values", "v_saturation")
 
 
 def cache_path(version: str) -> Path:
@@ -70,13 +87,42 @@ def _content(member_id: str) -> str:
     return "/".join(member_id.split("/")[2:])
 
 
-def _read(path: Path) -> dict[str, Any]:
+def _validate(payload: dict[str, Any]) -> None:
+    for key, section in expect(payload["conditions"], dict, "conditions").items():
+        for content, entry in expect(section, dict, f"conditions[{key!r}]").items():
+            where = f"conditions[{key!r}][{content!r}]"
+            expect(entry, dict, where, (*_FIELDS, *_SCALARS))
+            k = len(expect(entry["efforts"], list, f"{where}.efforts"))
+            for name in _FIELDS:
+                values = expect(entry[name], list, f"{where}.{name}")
+                if len(values) != k:
+                    raise InvalidValue(f"{where}.{name} has {len(values)} values, efforts {k}")
+                for i, value in enumerate(values):
+                    expect(value, float, f"{where}.{name}[{i}]")
+            for name in _SCALARS:
+                expect(entry[name], float, f"{where}.{name}")
+
+
+def _read(path: Path, rebuild: bool, log: Callable[[str], None]) -> dict[str, Any]:
+    """The sections of the cache `path` (conditions key → member content → entry), {}
+    without the file. An unreadable committed cache raises unless `rebuild`; any other
+    unreadable cache is moved aside (said in `log`) and {} returned (module docstring)."""
     if not path.is_file():
         return {}
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}  # unreadable: rebuilt
+        payload = read_json(
+            path, "the bound cache", tag=_FORMAT, fields=("conditions",), validate=_validate,
+            hint=f"{restore_hint(path)}, python -m train.floor --rebuild rebuilds it"
+            if is_committed(path) else None,
+        )  # fmt: skip
+    except FileFormatError as error:
+        if is_committed(path) and not rebuild:
+            raise
+        aside = move_aside(path)
+        log(f"{error.what} {path} is unreadable: {error.problem}; moved aside to {aside}, "
+            f"rebuilt into a fresh {path.name}")  # fmt: skip
+        return {}
+    return payload["conditions"]
 
 
 def _to_json(front: Front) -> dict[str, Any]:
@@ -102,6 +148,7 @@ def set_bounds(
     cache: Path | None,
     multipliers: np.ndarray = MULTIPLIERS,
     log: Callable[[str], None] = lambda _: None,
+    rebuild: bool = False,
 ) -> tuple[SetFloor, list[Front]]:
     """The floor of set `name` and its members' fronts (module docstring).
 
@@ -112,8 +159,14 @@ def set_bounds(
             run: its score denominators); the efforts e_ik follow from it.
         cache: the cache file (None: no cache, always solved).
         multipliers: (K,) μ_k.
+        log: progress, and what happened to the cache file.
+        rebuild: write the committed cache (a file under `train.files.ARTEFACTS`): solved
+            members are added to it, an unreadable one is moved aside and rebuilt. Other
+            cache files are always written so.
 
     Returns the `SetFloor` and the B `Front`s (voltages not kept when read from the cache).
+    Raises `train.files.FileFormatError` naming the committed cache if it is unreadable
+    and not `rebuild`; never changes that file then.
     """
     s = suite.set(name)
     drive = suite.drives[name]
@@ -123,8 +176,8 @@ def set_bounds(
     key = conditions_key(suite, multipliers)
     # One section per conditions key: other conditions (another dtype, weights or grid)
     # add their own section and never overwrite the committed fronts.
-    payload = _read(cache) if cache is not None else {}
-    sections = payload.get("conditions", {}) if payload.get("format") == _FORMAT else {}
+    sections = _read(cache, rebuild, log) if cache is not None else {}
+    writable = cache is not None and (rebuild or not is_committed(cache))
     stored = dict(sections.get(key, {}))
     fronts, solved = [], 0
     for b, member_id in enumerate(s.member_ids()):
@@ -140,9 +193,12 @@ def set_bounds(
         stored[content] = _to_json(front)
         fronts.append(front)
         solved += 1
-        if cache is not None:  # written after each member: an interrupted build keeps its work
+        if writable:  # written after each member: an interrupted build keeps its work
             sections = {**sections, key: stored}
             write_json(cache, {"format": _FORMAT, "conditions": sections}, indent=0)
+        elif cache is not None:
+            log(f"  bound: {member_id} is not in the committed cache {cache}: solved, not "
+                "written (python -m train.floor --rebuild writes it)")  # fmt: skip
     none = np.asarray([f.loss_vib_none for f in fronts])
     if not np.allclose(none, loss_vib_none, rtol=1e-8, atol=0):
         raise ValueError(
@@ -166,12 +222,15 @@ def suite_bounds(
     loss_vib_none: Mapping[str, np.ndarray],
     cache: Path | None,
     log: Callable[[str], None] = lambda _: None,
+    rebuild: bool = False,
 ) -> dict[str, tuple[SetFloor, list[Front], np.ndarray]]:
-    """`set_bounds` of every set: set name → (floor, fronts, loss_vib_none)."""
+    """`set_bounds` of every set (with `cache`, `log` and `rebuild`): set name → (floor,
+    fronts, loss_vib_none)."""
     out = {}
     for s in suite.sets:
         t0 = time.perf_counter()
-        floor, fronts = set_bounds(suite, s.name, loss_vib_none[s.name], cache, log=log)
+        floor, fronts = set_bounds(suite, s.name, loss_vib_none[s.name], cache, log=log,
+                                   rebuild=rebuild)  # fmt: skip
         solved = sum(not f.cached for f in fronts)
         log(f"bound of {s.name}: {s.size} members ({solved} solved) in "
             f"{time.perf_counter() - t0:.0f} s")  # fmt: skip

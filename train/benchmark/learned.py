@@ -12,7 +12,6 @@ members, and take the mean.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from flexjax.metrics import BOOTSTRAP_RESAMPLES, CONFIDENCE, pooled_v_rms
+
+from ..files import read_json
 
 __all__ = [
     "compute_rows",
@@ -175,9 +176,10 @@ def compute_rows(rl_meta: Mapping[str, Sequence[Mapping[str, Any]]], tuning: Map
 
 
 def read_meta(path: Path) -> dict[str, Any]:
-    """config.json and metrics.json of one run directory."""
+    """config.json and metrics.json of one run directory (None for one absent; an
+    unreadable one raises `train.files.FileFormatError` naming it)."""
     out = {"path": str(path)}
     for name in ("config", "metrics"):
         file = path / f"{name}.json"
-        out[name] = json.loads(file.read_text()) if file.is_file() else None
+        out[name] = read_json(file, f"the agent's {name}") if file.is_file() else None
     return out

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -10,15 +9,15 @@ import numpy as np
 
 from flexjax.metrics import amplitude_spectrum, probe_deflection
 
+from ..files import atomic_write
 from .report import HIGHER_IS_BETTER, TABLE_KEYS
 
 # --------------------------------------------------------------------------- output
 
 
 def _save_figure(fig: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
+    """`fig` to `path` at 110 dpi, atomically; the format is the path's suffix."""
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format=path.suffix[1:]))
 
 
 def _plots(out: Path, suite: Any, evaluation: Any, table: dict, shown: list[str]) -> list[Path]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable
 from typing import Any
 
@@ -102,16 +101,39 @@ def _row(set_name: str, point: fronts.FrontPoint, n: int, n_diverged: int) -> Se
     )  # fmt: skip
 
 
-@functools.lru_cache(maxsize=4)
-def _reference(quick: bool, sensor_noise: float) -> tuple[Suite, Evaluation, dict[str, Any]]:
+_REFERENCES: dict[tuple[bool, float], tuple[Suite, Evaluation, dict[str, Any]]] = {}
+_KEPT = 4  # profiles kept per process
+
+
+def _reference(
+    quick: bool, sensor_noise: float, log: Callable[[str], None] | None = None
+) -> tuple[Suite, Evaluation, dict[str, Any]]:
     """The checked suite, "none"'s evaluation and every set's bound (deterministic, so
-    computed once per process and profile)."""
-    suite = make_suite(HarnessConfig(sensor_noise=sensor_noise, **(QUICK if quick else {})))
-    testset.check(suite)  # raises ValueError naming the first drifted member
-    reference = evaluate(suite, {})
-    losses = {k: np.asarray([m["loss_vib"] for m in v]) for k, v in reference.runs["none"].items()}
-    bounds = floor.suite_bounds(suite, losses, floor.cache_path(testset.CURRENT))
-    return suite, reference, bounds
+    computed once per process and profile; the last `_KEPT` profiles are kept). `log`
+    (None: silent) gets the progress of a computation, the bound's included (a member
+    solved, not found in the committed cache). Raises ValueError if the suite drifted
+    from the frozen test set, `train.files.FileFormatError` (a ValueError) naming an
+    unreadable frozen test set or bound cache."""
+    key = (bool(quick), float(sensor_noise))
+    if key not in _REFERENCES:
+        say = log or (lambda _: None)
+        say(f"suite, no control and the bound ({'quick' if quick else 'default'} profile) ...")
+        suite = make_suite(HarnessConfig(sensor_noise=sensor_noise, **(QUICK if quick else {})))
+        testset.check(suite)  # raises ValueError naming the first drifted member
+        reference = evaluate(suite, {})
+        none = reference.runs["none"]
+        losses = {k: np.asarray([m["loss_vib"] for m in v]) for k, v in none.items()}
+        bounds = floor.suite_bounds(suite, losses, floor.cache_path(testset.CURRENT), say)
+        while len(_REFERENCES) >= _KEPT:
+            del _REFERENCES[next(iter(_REFERENCES))]
+        _REFERENCES[key] = suite, reference, bounds
+    return _REFERENCES[key]
+
+
+def _one_line(error: BaseException) -> str:
+    """The exception's type and the first line of its message."""
+    lines = str(error).strip().splitlines()
+    return type(error).__name__ + (f": {lines[0]}" if lines else "")
 
 
 def _as_candidate(candidate: Classical | Policy | ActFn) -> Classical | Policy:
@@ -147,9 +169,11 @@ def score(
         log: progress messages (None: silent).
 
     Returns the `ScoreTable`. Raises RuntimeError unless JAX runs in float64 (the frozen
-    set and its bound are float64), ValueError if the suite drifted from the frozen set,
-    a policy returns actions of another shape, or a run scores below the bound's floor;
-    TypeError for a candidate of another kind.
+    set and its bound are float64), ValueError if the suite drifted from the frozen set
+    (`train.files.FileFormatError`, a ValueError, if the frozen set or the bound's cache
+    is unreadable), the candidate raises while it is scored (any exception, named with
+    the candidate: the message's first line), a policy returns actions of another shape,
+    or a run scores below the bound's floor; TypeError for a candidate of another kind.
     """
     candidate = _as_candidate(candidate)
     if jnp.result_type(float) != jnp.float64:
@@ -157,14 +181,14 @@ def score(
         raise RuntimeError(
             'the benchmark runs in float64: call jax.config.update("jax_enable_x64", True) first'
         )
-    say = log or (lambda _: None)
-    say(f"suite, no control and the bound ({'quick' if quick else 'default'} profile) ...")
-    suite, reference, bounds = _reference(bool(quick), float(sensor_noise))
+    suite, reference, bounds = _reference(bool(quick), float(sensor_noise), log)
     label = name if name != "none" else "none (candidate)"  # "none" is the harness's reference
     try:
         runs = evaluate(suite, {label: candidate}, log=log, reference=reference).runs[label]
     except ValueError as error:  # e.g. actions of the wrong shape: say whose
         raise ValueError(f"candidate {name!r}: {error}") from error
+    except Exception as error:  # the candidate's own code raised (the reference ran before)
+        raise ValueError(f"candidate {name!r} raised while being scored: {_one_line(error)}") from error
     checked = compare.check_above_floor(runs, bounds, name)
     rows = []
     for point in fronts.points_of(name, float("nan"), runs, bounds):

@@ -13,19 +13,19 @@ for a new version.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 from typing import Any
 
 from flexjax.trajectories import describe_trajectory, trajectory_hash
 
-from ..files import ARTEFACTS, plain, write_json
+from ..files import ARTEFACTS, expect, plain, read_json, write_json
 
-__all__ = ["CURRENT", "MEMBER_FIELDS", "QUICK", "SETS", "check", "freeze", "load"]
+__all__ = ["CURRENT", "FORMAT", "MEMBER_FIELDS", "QUICK", "SETS", "check", "freeze", "load", "path_of"]
 
 SETS = ARTEFACTS
 CURRENT = "v1"
+FORMAT = "flexjax-benchmark-members"
 # The quick profile's set sizes (benchmark, score, floor): a prefix of every frozen set.
 QUICK = {"n_random_smooth": 2, "n_point_to_point": 2, "n_perturbed": 2}
 # Configuration fields that define the members or their drives (not the noise, the set
@@ -53,7 +53,7 @@ def freeze(suite: Any, path: str | os.PathLike) -> Path:
     """Write the members of `suite` and its configuration to `path` (JSON, atomic)."""
     path = Path(path)
     payload = {
-        "format": "flexjax-benchmark-members",
+        "format": FORMAT,
         "version": path.stem,
         "config": plain(dataclasses.asdict(suite.config)),
         "sets": _entries(suite),
@@ -62,43 +62,63 @@ def freeze(suite: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+def path_of(version: str = CURRENT) -> Path:
+    """The frozen file of `version` (`SETS/<version>.json`)."""
+    return SETS / f"{version}.json"
+
+
+def _validate(data: dict[str, Any]) -> None:
+    expect(data["config"], dict, "config", MEMBER_FIELDS)
+    for name, entries in expect(data["sets"], dict, "sets").items():
+        for i, entry in enumerate(expect(entries, list, f"sets[{name!r}]")):
+            entry = expect(entry, dict, f"sets[{name!r}][{i}]", ("id", "trajectory_hash"))
+            for field in ("id", "trajectory_hash"):
+                expect(entry[field], str, f"sets[{name!r}][{i}].{field}")
+
+
 def load(version: str = CURRENT) -> dict[str, Any]:
-    """The frozen file of `version`."""
-    path = SETS / f"{version}.json"
+    """The frozen file of `version`. Raises FileNotFoundError if there is none and
+    `train.files.FileFormatError` (naming the file and the problem) if it is not a frozen
+    test set: not JSON, another format, or a set, member or configuration field missing."""
+    path = path_of(version)
     if not path.is_file():
         raise FileNotFoundError(f"no frozen test set {version!r} at {path}")
-    return json.loads(path.read_text())
+    return read_json(path, "the frozen test set", tag=FORMAT, fields=("config", "sets"),
+                     validate=_validate)  # fmt: skip
 
 
 def check(suite: Any, version: str = CURRENT) -> dict[str, int]:
     """Raise ValueError unless every member of `suite` is the frozen member of the same
-    set and index (its id: trajectory content and plant); a smaller suite must be a
-    prefix of each frozen set. Returns the number of members checked per set."""
+    set and index (its id: trajectory content and plant; and its trajectory hash); a
+    smaller suite must be a prefix of each frozen set. The messages name the frozen file
+    (an edited file is refused as a drifted suite is; an unreadable one by `load`).
+    Returns the number of members checked per set."""
     data = load(version)
     frozen = data["sets"]
+    name_of = f"{version} ({path_of(version)})"
     # The members' ids cover trajectory and plant; the drives and the bound also depend on
     # the timing and the amplifier, so those must match the frozen configuration too.
     config = plain(dataclasses.asdict(suite.config))
     for field in MEMBER_FIELDS:
         if config[field] != data["config"][field]:
             raise ValueError(
-                f"{field}={config[field]!r} differs from the frozen test set {version}'s "
+                f"{field}={config[field]!r} differs from the frozen test set {name_of}'s "
                 f"{data['config'][field]!r}"
             )
     checked = {}
     for name, entries in _entries(suite).items():
         if name not in frozen:
-            raise ValueError(f"set {name!r} is not in the frozen test set {version}")
+            raise ValueError(f"set {name!r} is not in the frozen test set {name_of}")
         reference = frozen[name]
         if len(entries) > len(reference):
             raise ValueError(
-                f"set {name!r} has {len(entries)} members, the frozen test set {version} "
+                f"set {name!r} has {len(entries)} members, the frozen test set {name_of} "
                 f"only {len(reference)}"
             )
         for i, (got, want) in enumerate(zip(entries, reference, strict=False)):
-            if got["id"] != want["id"]:
+            if (got["id"], got["trajectory_hash"]) != (want["id"], want["trajectory_hash"]):
                 raise ValueError(
-                    f"member {i} of set {name!r} drifted from the frozen test set {version}: "
+                    f"member {i} of set {name!r} drifted from the frozen test set {name_of}: "
                     f"{got['id']} (trajectory {got['trajectory_hash']}) is not "
                     f"{want['id']} (trajectory {want['trajectory_hash']})"
                 )

@@ -29,6 +29,7 @@ from flexjax.tuning import (
     shard_batch,
 )
 
+from ..files import finite_value
 from ..harness import Classical, HarnessConfig, MemberSet, Suite
 from ..harness import evaluate as harness_evaluate
 
@@ -284,12 +285,6 @@ def markdown_table(
     return "\n".join(lines)
 
 
-def _json_value(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return "inf" if value > 0 else "-inf" if value < 0 else "nan"
-    return value
-
-
 def held_out_json(table: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """{"held_out": {NAME: {METRIC: value}}}: headline keys, their .std, n_runs, n_diverged."""
     keys = TABLE_KEYS
@@ -297,8 +292,8 @@ def held_out_json(table: dict[str, dict[str, Any]]) -> dict[str, Any]:
     for name, summary in table.items():
         row = {}
         for key in keys:
-            row[key] = _json_value(summary.get(key))
-            row[f"{key}.std"] = _json_value(summary.get(f"{key}.std"))
+            row[key] = finite_value(summary.get(key))
+            row[f"{key}.std"] = finite_value(summary.get(f"{key}.std"))
         row["n_runs"] = summary["n_runs"]
         row["n_diverged"] = summary["n_diverged"]
         out[name] = row

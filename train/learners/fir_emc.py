@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -72,7 +71,7 @@ from flexjax.presets import SIMULATION_WEIGHTING
 from flexjax.rollout import rollout_batch
 from flexjax.tuning import EMCParams, EMCTuning, OptimizerConfig, RobustBatch, optimize
 
-from ..files import write_json
+from ..files import array_value, expect, read_json, write_json
 from ..harness import Classical, HarnessConfig, Suite, evaluate
 from ..harness.designs import lambda_family
 from .emc import TUNING_SEED, Profile, build_batches
@@ -559,21 +558,33 @@ def tune_ff_emc(
 # --------------------------------------------------------------------------- artefact
 
 
+_ENTRY_FIELDS = ("profile", "history", "preview", "r_ff", "relative_taps", "g_q", "g_v", "tuning")
+
+
+def _validate(payload: dict[str, Any]) -> None:
+    for preview, entries in expect(payload["previews"], dict, "previews").items():
+        for key, entry in expect(entries, dict, f"previews[{preview!r}]").items():
+            where = f"previews[{preview!r}][{key!r}]"
+            expect(entry, dict, where, _ENTRY_FIELDS)
+            for name in ("relative_taps", "g_q", "g_v"):
+                expect(entry[name], list, f"{where}.{name}")
+            tuning = expect(entry["tuning"], dict, f"{where}.tuning", ("trajectory_hashes",))
+            for split, hashes in expect(tuning["trajectory_hashes"], dict,
+                                        f"{where}.tuning.trajectory_hashes").items():  # fmt: skip
+                expect(hashes, list, f"{where}.tuning.trajectory_hashes[{split!r}]")
+
+
 def load_artefact(path: Path) -> dict[str, dict[str, Any]]:
     """The artefact's entries: preview (text) → effort (`repr(float)`) → entry
-    ({"profile", "relative_taps", "g_q", "g_v", "tuning"}); {} if the file is absent."""
+    ({"profile", "history", "preview", "r_ff", "relative_taps", "g_q", "g_v", "tuning"});
+    {} if the file is absent. Raises `train.files.FileFormatError` naming the file and
+    the problem if it is not such an artefact (not JSON, another format tag, an entry or
+    a field missing)."""
     path = Path(path)
     if not path.is_file():
         return {}
-    payload = json.loads(path.read_text())
-    if payload.get("format") != ARTEFACT_FORMAT:
-        raise ValueError(f"{path} is not a {ARTEFACT_FORMAT} file")
-    return payload.get("previews", {})
-
-
-def _plain(value: Any) -> Any:
-    array = np.asarray(value)
-    return array.item() if array.ndim == 0 else array.tolist()
+    return read_json(path, "the tuned FIR feedforward + EMC artefact", tag=ARTEFACT_FORMAT,
+                     fields=("previews",), validate=_validate)["previews"]  # fmt: skip
 
 
 def _entry(tuning: FFEMCTuning, params: FFEMCParams, gains: ModalGains, summary: dict) -> dict:
@@ -638,7 +649,7 @@ def _tuned_entries(
             ),
             "previews": previews,
         }
-        write_json(Path(target), payload, default=_plain)
+        write_json(Path(target), payload, default=array_value)
     return out
 
 

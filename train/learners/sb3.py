@@ -32,9 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import json
 import math
-import os
 import pickle
 import platform
 import shutil
@@ -49,7 +47,7 @@ import numpy as np
 from envs.sb3 import FlexPPMSB3VecEnv
 from flexjax import __version__ as flexjax_version
 
-from ..files import atomic_write
+from ..files import atomic_write, read_json, write_json
 
 ENV_ID = "flexjax/FlexPPM-v1"
 ALGOS = ("ppo", "sac", "td3")
@@ -371,11 +369,6 @@ class _Linear:
 # -------------------------------------------------------------------------------- helpers
 
 
-def _write_json(path: Path, payload: dict[str, Any]) -> None:
-    text = json.dumps(payload, indent=2, sort_keys=False, default=_jsonable) + "\n"
-    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
-
-
 def _jsonable(value: Any) -> Any:
     if isinstance(value, (np.integer, np.floating)):
         return value.item()
@@ -387,10 +380,8 @@ def _jsonable(value: Any) -> Any:
 
 
 def _save_model(model: Any, path: Path) -> None:
-    # SB3 adds ".zip" to names without it; the temporary name keeps that suffix.
-    tmp = path.with_name(f".{path.stem}.tmp.zip")
-    model.save(str(tmp))
-    os.replace(tmp, path)
+    # SB3 adds ".zip" only to names without a suffix; the temporary name has ".tmp".
+    atomic_write(path, lambda tmp: model.save(tmp))
 
 
 def _versions() -> dict[str, str]:
@@ -460,7 +451,7 @@ def _resolve_resume(path: str | Path, algo: str) -> _Resume:
             replay = path.with_name("replay_buffer.pkl")
             run_dir = path.parent
     config_path = run_dir / "config.json"
-    config = json.loads(config_path.read_text()) if config_path.exists() else None
+    config = read_json(config_path, "the run's configuration") if config_path.exists() else None
     if config is not None and config.get("algo") != algo:
         raise ValueError(
             f"resume path {str(path)!r} holds a {config.get('algo')!r} run "
@@ -566,7 +557,10 @@ def train(
     done = int(model.num_timesteps)
     if total <= done:
         raise ValueError(f"timesteps={total} is not beyond the resumed run's {done} steps")
-    previous = _read_json(out / "metrics.json") if resumed is not None else {}
+    metrics_path = out / "metrics.json"
+    previous = {}
+    if resumed is not None and metrics_path.exists():
+        previous = read_json(metrics_path, "the run's metrics")
     best_so_far = previous.get("best_mean_reward", -np.inf)
     callbacks, (evaluation, best_stats) = _callbacks(
         out, algo, profile, n_envs, eval_env, best_so_far
@@ -599,7 +593,7 @@ def train(
         "torch_threads": torch.get_num_threads(),
         "versions": _versions(),
     }
-    _write_json(out / "config.json", config)
+    write_json(out / "config.json", config, indent=2, default=_jsonable)
 
     learn_start = time.perf_counter()
     model.learn(
@@ -655,7 +649,7 @@ def train(
         "build_s": build_s,
         "wall_time_s": time.perf_counter() - start,
     }
-    _write_json(out / "metrics.json", metrics)
+    write_json(out / "metrics.json", metrics, indent=2, default=_jsonable)
     train_env.close()
     eval_env.close()
     return out
@@ -665,10 +659,6 @@ def _save_replay(model: Any, tmp: str) -> None:
     # SB3 appends ".pkl" to names without it, so write through a file object.
     with open(tmp, "wb") as f:
         pickle.dump(model.replay_buffer, f)
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    return json.loads(path.read_text()) if path.exists() else {}
 
 
 def _jax_x64() -> bool:
@@ -716,7 +706,9 @@ class LoadedPolicy:
 
 def load_policy(run_dir: str | Path, which: str = "model") -> LoadedPolicy:
     """The agent saved in `run_dir` (or an exported agent directory): `which` is
-    "model" (final) or "best_model" (best held-out evaluation)."""
+    "model" (final) or "best_model" (best held-out evaluation). Raises FileNotFoundError
+    for a missing file and `train.files.FileFormatError` naming an unreadable
+    config.json."""
     if which not in ("model", "best_model"):
         raise ValueError(f"which must be 'model' or 'best_model', got {which!r}")
     run_dir = Path(run_dir)
@@ -725,7 +717,7 @@ def load_policy(run_dir: str | Path, which: str = "model") -> LoadedPolicy:
     for required in (path, config_path):
         if not required.exists():
             raise FileNotFoundError(f"{str(required)!r} does not exist")
-    config = json.loads(config_path.read_text())
+    config = read_json(config_path, "the agent's configuration", fields=("env_kwargs",))
     algo = _check_algo(config.get("algo"))
     model = _algo_class(algo).load(str(path), device="cpu")
     stats = run_dir / ("best_vecnormalize.pkl" if which == "best_model" else "vecnormalize.pkl")
