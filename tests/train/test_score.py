@@ -36,6 +36,16 @@ def suite_factory(suite):
     return Classical(no_control)
 
 
+def raising(obs: np.ndarray) -> np.ndarray:
+    """A callable policy whose own code fails."""
+    raise RuntimeError("boom\nand a second line")
+
+
+def raising_factory(suite):
+    """A --policy factory whose own code fails."""
+    raise KeyError("no gains")
+
+
 @pytest.fixture(scope="module")
 def suite():
     return make_suite(HarnessConfig(**QUICK))
@@ -119,6 +129,21 @@ def test_bad_candidates_are_refused_by_name(capsys):
     out = subprocess.run([sys.executable, "-m", "train.score", "--policy", "nope_xyz:act"],
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert out.returncode == 2 and "cannot import module 'nope_xyz'" in out.stderr
+
+
+def test_a_candidate_that_raises_is_refused_in_one_line_by_name(capsys):
+    with pytest.raises(ValueError) as caught:
+        score(raising, quick=True, name="raising")
+    assert str(caught.value) == "candidate 'raising' raised while being scored: RuntimeError: boom"
+    assert isinstance(caught.value.__cause__, RuntimeError)
+    for spec, message in [
+        (f"{__name__}:raising", f"candidate '{__name__}:raising' raised while being scored: "
+                                "RuntimeError: boom"),
+        (f"{__name__}:raising_factory", f"--policy '{__name__}:raising_factory': the factory "
+                                        "raised KeyError: 'no gains'"),
+    ]:  # fmt: skip
+        assert main(["--policy", spec, "--quick"]) == 2
+        assert capsys.readouterr().err.splitlines()[-1] == f"error: {message}"
 
 
 def test_cli_prints_valid_json_with_score_one(capsys):
