@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import train.files
-from train.benchmark import families, floor, testset
+from train.benchmark import candidates, families, floor, testset
 from train.files import FileFormatError, move_aside, read_json
 from train.harness import HarnessConfig, make_suite
 from train.learners import fir_emc
@@ -130,6 +130,13 @@ def test_a_corrupt_committed_file_is_refused_by_name_and_left_as_it_is(committed
         assert repr(TAGS[name]) in message
     assert caught.value.path == path
     assert _snapshot(committed) == before  # nothing moved aside, nothing rewritten
+
+
+def test_the_tuning_hashes_check_names_a_corrupt_artefact(committed):
+    path = committed / "v1_tuned_ff_emc.json"
+    _truncate(path)
+    with pytest.raises(FileFormatError, match=rf"artefact {path} is unreadable: truncated"):
+        candidates.check_artefact_unseen(None, path)  # refused before the suite is read
 
 
 def test_the_committed_files_read_as_before(committed):

@@ -15,7 +15,7 @@ from ..files import read_json
 from ..harness import Classical, Policy
 from ..harness.designs import lambda_family
 from ..learners.emc import PROFILES, TUNING_SEED, split_trajectories
-from ..learners.fir_emc import load_artefact
+from ..learners.fir_emc import tuning_hashes
 from ..learners.sb3 import load_policy
 from .learned import seed_dirs
 
@@ -101,14 +101,10 @@ def check_artefact_unseen(suite: Any, artefact: Path) -> int:
     """Raise ValueError if a trajectory that `train.tune_ff`'s artefact records as tuned
     on (its entries' training and validation content hashes) is a test member of
     `suite`. Returns the number of distinct hashes checked. Raises FileNotFoundError
-    without the file and `train.files.FileFormatError` if it is unreadable
-    (`train.learners.fir_emc.load_artefact`)."""
+    without the file and `train.files.FileFormatError` naming it if those hashes cannot
+    be read (`train.learners.fir_emc.tuning_hashes`)."""
 
-    if not Path(artefact).is_file():
-        raise FileNotFoundError(f"no tuned FIR feedforward + EMC artefact at {artefact}")
-    previews = load_artefact(Path(artefact))
-    seen = {h for entries in previews.values() for entry in entries.values()
-            for hashes in entry["tuning"]["trajectory_hashes"].values() for h in hashes}  # fmt: skip
+    seen = tuning_hashes(Path(artefact))
     test = {trajectory_hash(t) for s in suite.sets for t in s.trajectories}
     shared = seen & test
     if shared:

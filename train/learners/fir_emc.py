@@ -559,19 +559,42 @@ def tune_ff_emc(
 
 
 _ENTRY_FIELDS = ("profile", "history", "preview", "r_ff", "relative_taps", "g_q", "g_v", "tuning")
+_WHAT = "the tuned FIR feedforward + EMC artefact"
 
 
-def _validate(payload: dict[str, Any]) -> None:
+def _entries(payload: dict[str, Any], fields: Sequence[str]) -> list[tuple[str, dict]]:
+    """(where, entry) of every entry of `payload`, each checked to have `fields`."""
+    out = []
     for preview, entries in expect(payload["previews"], dict, "previews").items():
         for key, entry in expect(entries, dict, f"previews[{preview!r}]").items():
             where = f"previews[{preview!r}][{key!r}]"
-            expect(entry, dict, where, _ENTRY_FIELDS)
-            for name in ("relative_taps", "g_q", "g_v"):
-                expect(entry[name], list, f"{where}.{name}")
-            tuning = expect(entry["tuning"], dict, f"{where}.tuning", ("trajectory_hashes",))
-            for split, hashes in expect(tuning["trajectory_hashes"], dict,
-                                        f"{where}.tuning.trajectory_hashes").items():  # fmt: skip
-                expect(hashes, list, f"{where}.tuning.trajectory_hashes[{split!r}]")
+            out.append((where, expect(entry, dict, where, fields)))
+    return out
+
+
+def _validate_hashes(payload: dict[str, Any]) -> None:
+    for where, entry in _entries(payload, ("tuning",)):
+        tuning = expect(entry["tuning"], dict, f"{where}.tuning", ("trajectory_hashes",))
+        for split, hashes in expect(tuning["trajectory_hashes"], dict,
+                                    f"{where}.tuning.trajectory_hashes").items():  # fmt: skip
+            expect(hashes, list, f"{where}.tuning.trajectory_hashes[{split!r}]")
+
+
+def _validate(payload: dict[str, Any]) -> None:
+    for where, entry in _entries(payload, _ENTRY_FIELDS):
+        for name in ("relative_taps", "g_q", "g_v"):
+            expect(entry[name], list, f"{where}.{name}")
+    _validate_hashes(payload)
+
+
+def tuning_hashes(path: Path) -> set[str]:
+    """The trajectory content hashes that the artefact's entries record as tuned on (their
+    `tuning.trajectory_hashes`, every split). Reads only those fields; raises
+    FileNotFoundError without the file, `train.files.FileFormatError` naming it if they
+    cannot be read."""
+    payload = read_json(path, _WHAT, fields=("previews",), validate=_validate_hashes)
+    return {h for _, entry in _entries(payload, ()) for hashes in
+            entry["tuning"]["trajectory_hashes"].values() for h in hashes}  # fmt: skip
 
 
 def load_artefact(path: Path) -> dict[str, dict[str, Any]]:
@@ -583,8 +606,8 @@ def load_artefact(path: Path) -> dict[str, dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         return {}
-    return read_json(path, "the tuned FIR feedforward + EMC artefact", tag=ARTEFACT_FORMAT,
-                     fields=("previews",), validate=_validate)["previews"]  # fmt: skip
+    return read_json(path, _WHAT, tag=ARTEFACT_FORMAT, fields=("previews",),
+                     validate=_validate)["previews"]  # fmt: skip
 
 
 def _entry(tuning: FFEMCTuning, params: FFEMCParams, gains: ModalGains, summary: dict) -> dict:
