@@ -112,7 +112,7 @@ def _read(path: Path, rebuild: bool, log: Callable[[str], None]) -> dict[str, An
     try:
         payload = read_json(
             path, "the bound cache", tag=_FORMAT, fields=("conditions",), validate=_validate,
-            hint=f"{restore_hint(path)}, python -m train.floor --rebuild rebuilds it"
+            hint=f"{restore_hint(path)}, or python -m train.floor --rebuild rebuilds it"
             if is_committed(path) else None,
         )  # fmt: skip
     except FileFormatError as error:
