@@ -13,6 +13,11 @@ FrontPoint`): members, mean score and its 95 % bootstrap interval, pooled v_rms,
 voltage, and the set's bound_fraction at its pooled budget. A set with a diverged member
 is reported as diverged, with no numbers (MODEL.md §7: never averaged over the rest).
 The suite, "none"'s runs and the bounds are computed once per process and profile.
+
+The committed files are only read: a member missing from the bound's cache is solved and
+said in the log, not written (`python -m train.floor --rebuild` writes it). An
+unreadable frozen test set or bound cache, and a candidate that raises, stop the command
+with a one-line error naming it (exit status 2).
 """
 
 from __future__ import annotations
