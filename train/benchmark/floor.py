@@ -175,7 +175,7 @@ def set_bounds(
     efforts = set_efforts(multipliers, loss_vib_none, n_values)  # (B, K)
     key = conditions_key(suite, multipliers)
     # One section per conditions key: other conditions (another dtype, weights or grid)
-    # add their own section and never overwrite the committed fronts.
+    # add their own section (where the cache is writable), never overwriting others.
     sections = _read(cache, rebuild, log) if cache is not None else {}
     writable = cache is not None and (rebuild or not is_committed(cache))
     stored = dict(sections.get(key, {}))
@@ -197,7 +197,8 @@ def set_bounds(
             sections = {**sections, key: stored}
             write_json(cache, {"format": _FORMAT, "conditions": sections}, indent=0)
         elif cache is not None:
-            log(f"  bound: {member_id} is not in the committed cache {cache}: solved, not "
+            where = "is not in" if entry is None else "has other efforts in"
+            log(f"  bound: {member_id} {where} the committed cache {cache}: solved, not "
                 "written (python -m train.floor --rebuild writes it)")  # fmt: skip
     none = np.asarray([f.loss_vib_none for f in fronts])
     if not np.allclose(none, loss_vib_none, rtol=1e-8, atol=0):
