@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import jax
 import numpy as np
 
+from .files import finite_value
 from .studies.reproduction import (
     QUICK_RAMPS_S,
     RAMPS_S,
@@ -43,12 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick", action="store_true", help="reduced run for CI: 1 revolution, t_ramp ∈ {1, 10} ms"
     )
     return p
-
-
-def _json_value(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return "inf" if value > 0 else "-inf" if value < 0 else "nan"
-    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                 "velocity": "ideal",
                 "dtype": "float64",
             },
-            "rows": [{k: _json_value(v) for k, v in r.items()} for r in rows],
+            "rows": [{k: finite_value(v) for k, v in r.items()} for r in rows],
             "figures": [str(p) for p in figures],
             "runtime_s": elapsed,
         }

@@ -4,7 +4,6 @@ member was seen in tuning or training (content hashes)."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -14,9 +13,11 @@ from flexjax.presets import SIMULATION_WEIGHTING
 from flexjax.trajectories import check_disjoint, trajectory_hash
 
 from ..environments import functional as F
+from ..files import read_json
 from ..harness import Classical, Policy
 from ..harness.designs import lambda_family
 from ..learners.emc import PROFILES, TUNING_SEED, split_trajectories
+from ..learners.fir_emc import tuning_hashes
 from ..learners.sb3 import load_policy
 from .learned import seed_dirs
 
@@ -51,7 +52,9 @@ def rl_candidates(
     agents: Mapping[str, Sequence[Path]], log: Callable[[str], None] = print
 ) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
     """Harness policies of the saved agents (algo → one per seed) and their training
-    metadata (algo → per seed {"path", "config", "metrics"})."""
+    metadata (algo → per seed {"path", "config", "metrics"}; "metrics" None without a
+    metrics.json). An unreadable config.json or metrics.json raises
+    `train.files.FileFormatError` naming it."""
 
     out, meta = {}, {}
     for algo, paths in agents.items():
@@ -63,7 +66,8 @@ def rl_candidates(
             meta[algo].append({
                 "path": str(path),
                 "config": loaded.config,
-                "metrics": json.loads(metrics_path.read_text()) if metrics_path.is_file() else None,
+                "metrics": read_json(metrics_path, "the agent's training metrics")
+                if metrics_path.is_file() else None,
             })  # fmt: skip
         log(
             f"loaded {algo}: {len(paths)} seed(s) from {paths[0].parent if len(paths) > 1 else paths[0]}"
@@ -98,11 +102,11 @@ def check_test_members_unseen(
 def check_artefact_unseen(suite: Any, artefact: Path) -> int:
     """Raise ValueError if a trajectory that `train.tune_ff`'s artefact records as tuned
     on (its entries' training and validation content hashes) is a test member of
-    `suite`. Returns the number of distinct hashes checked."""
+    `suite`. Returns the number of distinct hashes checked. Raises FileNotFoundError
+    without the file and `train.files.FileFormatError` naming it if those hashes cannot
+    be read (`train.learners.fir_emc.tuning_hashes`)."""
 
-    data = json.loads(Path(artefact).read_text())
-    seen = {h for entries in data.get("previews", {}).values() for entry in entries.values()
-            for hashes in entry["tuning"]["trajectory_hashes"].values() for h in hashes}  # fmt: skip
+    seen = tuning_hashes(Path(artefact))
     test = {trajectory_hash(t) for s in suite.sets for t in s.trajectories}
     shared = seen & test
     if shared:

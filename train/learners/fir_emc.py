@@ -39,7 +39,6 @@ v1_tuned_ff_emc.json`), keyed by preview and effort and read back unless `retune
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -76,7 +75,7 @@ from flexjax.tuning import (
     optimize,
 )
 
-from ..files import write_json
+from ..files import array_value, expect, read_json, write_json
 from ..harness import Classical, HarnessConfig, Suite, evaluate
 from ..harness.designs import lambda_family
 from .emc import TUNING_SEED, Profile, build_batches
@@ -538,21 +537,56 @@ def tune_ff_emc(
 # --------------------------------------------------------------------------- artefact
 
 
+_ENTRY_FIELDS = ("profile", "history", "preview", "r_ff", "relative_taps", "g_q", "g_v", "tuning")
+_WHAT = "the tuned FIR feedforward + EMC artefact"
+
+
+def _entries(payload: dict[str, Any], fields: Sequence[str]) -> list[tuple[str, dict]]:
+    """(where, entry) of every entry of `payload`, each checked to have `fields`."""
+    out = []
+    for preview, entries in expect(payload["previews"], dict, "previews").items():
+        for key, entry in expect(entries, dict, f"previews[{preview!r}]").items():
+            where = f"previews[{preview!r}][{key!r}]"
+            out.append((where, expect(entry, dict, where, fields)))
+    return out
+
+
+def _validate_hashes(payload: dict[str, Any]) -> None:
+    for where, entry in _entries(payload, ("tuning",)):
+        tuning = expect(entry["tuning"], dict, f"{where}.tuning", ("trajectory_hashes",))
+        for split, hashes in expect(tuning["trajectory_hashes"], dict,
+                                    f"{where}.tuning.trajectory_hashes").items():  # fmt: skip
+            expect(hashes, list, f"{where}.tuning.trajectory_hashes[{split!r}]")
+
+
+def _validate(payload: dict[str, Any]) -> None:
+    for where, entry in _entries(payload, _ENTRY_FIELDS):
+        for name in ("relative_taps", "g_q", "g_v"):
+            expect(entry[name], list, f"{where}.{name}")
+    _validate_hashes(payload)
+
+
+def tuning_hashes(path: Path) -> set[str]:
+    """The trajectory content hashes that the artefact's entries record as tuned on (their
+    `tuning.trajectory_hashes`, every split). Reads only those fields; raises
+    FileNotFoundError without the file, `train.files.FileFormatError` naming it if they
+    cannot be read."""
+    payload = read_json(path, _WHAT, fields=("previews",), validate=_validate_hashes)
+    return {h for _, entry in _entries(payload, ()) for hashes in
+            entry["tuning"]["trajectory_hashes"].values() for h in hashes}  # fmt: skip
+
+
 def load_artefact(path: Path) -> dict[str, dict[str, Any]]:
     """The artefact's entries: preview (text) → effort (`repr(float)`) → entry
-    ({"profile", "relative_taps", "g_q", "g_v", "tuning"}); {} if the file is absent."""
+    ({"profile", "history", "preview", "r_ff", "relative_taps", "g_q", "g_v", "tuning"});
+    {} if the file is absent. Raises `train.files.FileFormatError` naming the file and
+    the problem if it is not such an artefact (not JSON, another format tag, an entry or
+    a field missing)."""
     path = Path(path)
     if not path.is_file():
         return {}
-    payload = json.loads(path.read_text())
-    if payload.get("format") != ARTEFACT_FORMAT:
-        raise ValueError(f"{path} is not a {ARTEFACT_FORMAT} file")
-    return payload.get("previews", {})
-
-
-def _plain(value: Any) -> Any:
-    array = np.asarray(value)
-    return array.item() if array.ndim == 0 else array.tolist()
+    return read_json(path, _WHAT, tag=ARTEFACT_FORMAT, fields=("previews",),
+                     validate=_validate)["previews"]  # fmt: skip
 
 
 def _entry(tuning: FFEMCTuning, params: FFEMCParams, gains: ModalGains, summary: dict) -> dict:
@@ -617,7 +651,7 @@ def _tuned_entries(
             ),
             "previews": previews,
         }
-        write_json(Path(target), payload, default=_plain)
+        write_json(Path(target), payload, default=array_value)
     return out
 
 
