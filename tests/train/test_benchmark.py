@@ -4,6 +4,7 @@ the numbers the benchmark wrote."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import pytest
@@ -12,7 +13,7 @@ from train import harness as H
 from train.benchmark import __main__ as benchmark
 from train.benchmark import candidates
 from train.benchmark import report as report_module
-from train.learners.sb3 import load_policy, train
+from train.learners.sb3 import load_policy
 
 EXPECTED = {
     "none",
@@ -26,18 +27,13 @@ EXPECTED = {
 }
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """A quick PPO agent (train.rl's quick profile) and the quick benchmark on it."""
-    root = tmp_path_factory.mktemp("bench")
-    train("ppo", root / "agents" / "ppo", quick=True)
-    out = root / "out"
-    assert benchmark.main(["--quick", "--out", str(out), "--agents", str(root / "agents")]) == 0
-    return root, out
+def _loss(row: dict) -> float | None:
+    """A table.csv row's mean loss (None when the row diverged: an empty cell)."""
+    return float(row["loss"]) if row["loss"] else None
 
 
-def test_quick_benchmark_writes_every_output(run):
-    _, out = run
+def test_quick_benchmark_writes_every_output(quick_benchmark):
+    out = quick_benchmark
     for name in ("table.md", "table.csv", "table_perturbed.csv", "report.md", "results.json"):
         assert (out / name).stat().st_size > 0, name
     for name in ("metrics.png", "time_response.png", "spectra.png"):
@@ -56,7 +52,6 @@ def test_quick_benchmark_writes_every_output(run):
     assert float(by_name["ppo_clipped"]["v_peak"]) <= limit * (1 + 1e-6)
     assert float(by_name["tuned_emc_clipped"]["v_peak"]) <= limit * (1 + 1e-9)
     report = (out / "report.md").read_text()
-    assert "ppo" in report and ("does not beat" in report or "beats" in report)
     # The fronts: every family on every set, the floor check stated, the figures written.
     for name in ("fronts.png", "learning_curves.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
@@ -76,17 +71,38 @@ def test_quick_benchmark_writes_every_output(run):
     assert "### Headline by declared preview P" in report and "Target: bound_fraction" in report
 
 
-def test_saved_agent_reproduces_the_benchmarks_numbers(run):
-    """Load the agent afresh, score it on a suite built from the benchmark's recorded
-    configuration: the same numbers as in results.json."""
-    root, out = run
-    results = json.loads((out / "results.json").read_text())
-    config = results["harness"]
-    sizes = {k: config[k] for k in ("n_random_smooth", "n_point_to_point", "n_perturbed")}
-    suite = H.make_suite(H.HarnessConfig(**sizes, seed=config["seed"]))
-    loaded = load_policy(root / "agents" / "ppo")
+def test_the_verdict_follows_the_tables_losses(quick_benchmark):
+    """The report's RL-vs-EMC verdicts are the table's: "beats" iff the agent's mean loss
+    (table.csv, as in results.json) is below paper EMC's, for the agent and for its row
+    clipped to paper EMC's peak voltage; the losses it quotes are the table's."""
+    out = quick_benchmark
+    rows = {r["controller"]: r for r in csv.DictReader((out / "table.csv").open())}
+    table = json.loads((out / "results.json").read_text())["table"]
+    emc = _loss(rows["paper_emc"])
+    assert emc == pytest.approx(table["paper_emc"]["loss"], rel=1e-15)
+    lines = (out / "report.md").read_text().splitlines()
+    for name, prefix in (("ppo", "- **ppo "), ("ppo_clipped", "  - held to paper EMC's peak")):
+        agent = _loss(rows[name])
+        expected = "beats" if agent is not None and agent < emc else "does not beat"
+        (line,) = [line for line in lines if line.startswith(prefix)]
+        said = "does not beat" if "does not beat" in line else "beats" if "beats" in line else None
+        assert said == expected, (name, agent, emc, line)
+        if name == "ppo" and agent is not None:  # "(agent vs emc)", 4 significant digits
+            quoted = line.split("on the loss** (")[1].split(")")[0].split(" vs ")
+            assert [float(q) for q in quoted] == pytest.approx([agent, emc], rel=5e-4)
+
+
+def test_saved_agent_reproduces_the_benchmarks_numbers(quick_benchmark, quick_ppo, quick_reference):
+    """Load the agent afresh, score it on the session's quick suite (and its no-control
+    reference), whose configuration is the one the benchmark recorded: the same numbers
+    as in results.json."""
+    suite, none, _ = quick_reference
+    results = json.loads((quick_benchmark / "results.json").read_text())
+    config = json.loads(json.dumps(benchmark._json_ready(dataclasses.asdict(suite.config))))
+    assert results["harness"] == config  # the same members, noise and weights
+    loaded = load_policy(quick_ppo)
     policy = H.Policy(act=loaded.act, env_kwargs=loaded.env_kwargs)
-    evaluation = H.evaluate(suite, {"ppo": policy})
+    evaluation = H.evaluate(suite, {"ppo": policy}, reference=none)
     assert evaluation.member_ids == results["member_ids"]
     summary = evaluation.summary("ppo")
     for key in report_module.TABLE_KEYS:

@@ -3,7 +3,6 @@ against an independent recomputation and against the paper's printed values."""
 
 from __future__ import annotations
 
-import json
 import math
 
 import jax
@@ -15,7 +14,6 @@ pytest.importorskip("matplotlib")
 import flexjax as fj  # noqa: E402
 from flexjax.control import no_control  # noqa: E402
 from flexjax.rollout import rollout  # noqa: E402
-from train import reproduce
 
 FIGURES = (
     "fig05_deflection_three_links.png",
@@ -73,11 +71,9 @@ EXPECTED_KEYS = (
 
 
 @pytest.fixture(scope="module")
-def output(tmp_path_factory):
-    out = tmp_path_factory.mktemp("reproduce")
-    json_path = out / "table.json"
-    assert reproduce.main(["--quick", "--out", str(out), "--json", str(json_path)]) == 0
-    payload = json.loads(json_path.read_text())
+def output(quick_reproduction):
+    """The session's one `python -m train.reproduce --quick` (tests/conftest.py)."""
+    out, payload = quick_reproduction
     rows = {r["key"]: r for r in payload["rows"]}
     return out, payload, rows
 

@@ -35,8 +35,9 @@ RUN_FILES = (
 
 
 @pytest.fixture(scope="module")
-def ppo_run(tmp_path_factory) -> Path:
-    return rl.train("ppo", tmp_path_factory.mktemp("rl") / "ppo", quick=True, seed=0)
+def ppo_run(quick_ppo) -> Path:
+    """The session's one quick PPO run, seed 0 (tests/conftest.py; read only)."""
+    return quick_ppo
 
 
 def _parameters(path: Path) -> dict[str, np.ndarray]:

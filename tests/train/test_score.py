@@ -15,7 +15,7 @@ from flexjax.metrics import bound_fraction, pooled_v_rms, summarize
 from flexjax.presets import SIMULATION_WEIGHTING
 from train.benchmark import floor, testset
 from train.benchmark.score import score
-from train.harness import Classical, HarnessConfig, evaluate, lambda_candidate, make_suite, profiles
+from train.harness import Classical, HarnessConfig, evaluate, lambda_candidate, profiles
 from train.score import main
 
 QUICK = profiles.suite_sizes(profiles.QUICK)
@@ -40,11 +40,6 @@ def suite_factory(suite):
 
 
 @pytest.fixture(scope="module")
-def suite():
-    return make_suite(HarnessConfig(**QUICK))
-
-
-@pytest.fixture(scope="module")
 def zero_table():
     return score(zeros, quick=True, name="zeros")
 
@@ -66,12 +61,15 @@ def test_a_zero_policy_scores_exactly_one_with_no_bound_fraction(zero_table):
     assert "| random_smooth | 2 | 0 | 1 [1, 1] | 0 | 0 | 0.000 |" in zero_table.to_markdown()
 
 
-def test_paper_emc_equals_the_harness_own_evaluation(suite):
-    # An independent path: our own suite, the harness's evaluate and summarize, the floor.
+def test_paper_emc_equals_the_harness_own_evaluation(quick_reference):
+    # An independent path: the harness's evaluate and summarize, the floor, on the
+    # session's quick suite (tests/train/conftest.py: the one score() uses, built once).
+    suite, reference, _ = quick_reference
+    assert suite.config == HarnessConfig(**QUICK)
     emc = lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
     table = score(emc, quick=True, name="paper_emc")
-    evaluation = evaluate(suite, {"emc": emc})
-    none = evaluation.runs["none"]
+    evaluation = evaluate(suite, {"emc": emc}, reference=reference)
+    none = reference.runs["none"]
     losses = {k: np.asarray([m["loss_vib"] for m in v]) for k, v in none.items()}
     bounds = floor.suite_bounds(suite, losses, floor.cache_path(testset.CURRENT))
     for row in table.rows:
@@ -94,7 +92,8 @@ def test_paper_emc_equals_the_harness_own_evaluation(suite):
     assert table.rows[0].score == pytest.approx(0.74, abs=0.01)
 
 
-def test_a_diverged_set_is_reported_whole_without_numbers(suite):
+def test_a_diverged_set_is_reported_whole_without_numbers(quick_suite):
+    suite = quick_suite
     # IMSC at λ = 1e−5 is a saturated limit cycle on the paper circle (MODEL.md §7).
     table = score(lambda_candidate(suite, "imsc", 1e-5), quick=True, name="imsc")
     circle = table.rows[0]

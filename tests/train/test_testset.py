@@ -10,11 +10,7 @@ from train.benchmark import testset
 from train.harness import HarnessConfig, make_suite, profiles
 
 QUICK = profiles.suite_sizes(profiles.QUICK)
-
-
-@pytest.fixture(scope="module")
-def quick_suite():
-    return make_suite(HarnessConfig(**QUICK))
+# quick_suite: the session's quick suite, HarnessConfig(**QUICK) (tests/train/conftest.py).
 
 
 def test_quick_suite_is_a_prefix_of_the_frozen_set(quick_suite):

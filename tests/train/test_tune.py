@@ -17,10 +17,14 @@ pytest.importorskip("optax")
 pytest.importorskip("matplotlib")
 pytest.importorskip("tqdm")
 
+import jax  # noqa: E402
+
 from flexjax import simulate  # noqa: E402
+from flexjax.bench import compiled_memory_mb, fresh_python  # noqa: E402
 from flexjax.gains_file import load_gains  # noqa: E402
 from flexjax.metrics import METRIC_KEYS  # noqa: E402
 from flexjax.trace import load_trace  # noqa: E402
+from flexjax.tuning import EMCTuning, make_loss  # noqa: E402
 from train import tune as tune_command
 from train.learners import emc as tune
 from train.learners import speed
@@ -111,27 +115,92 @@ def test_simulate_refuses_gains_of_another_plant(run, tmp_path, capsys):
     assert simulate.main(["--gains", str(gains), "--controller", "ppf", "--out", out]) == 2
 
 
+def _state_and_argument_bytes(horizon_s: float, batch: int) -> tuple[int, int, int]:
+    """(bytes of one plant state of the batch, bytes of the value-and-grad's arguments,
+    plant steps) of the benchmark's problem, from its arrays (not from XLA)."""
+    robust, gains = speed._bench_problem(horizon_s, batch)
+    x = EMCTuning().init(gains)
+    state = sum(np.asarray(leaf).nbytes for leaf in jax.tree.leaves(robust.initial_state))
+    arguments = sum(np.asarray(leaf).nbytes for leaf in jax.tree.leaves((x, robust)))
+    return state, arguments, robust.drive.dq.shape[0]
+
+
 def test_bench_keys(monkeypatch):
-    small = speed._grad_over_forward(0.01, 4, 50, repeats=1)
-    assert small["ratio"] > 0 and small["mem_mb"] > 0 and small["forward_s"] > 0
-    calls = []
+    """`bench_keys(quick=True)` on a problem 10 times shorter with 8 members (the real
+    sizes are `python -m train.bench --quick`'s, run once by .ci/run): each ratio key
+    comes from one call that timed the forward pass and the value-and-grad on the same
+    batch; the memory key is the compiled value-and-grad's at the long horizon, within
+    what it must hold and what checkpointing saves."""
+    measured, timings = [], []
+    grad_over_forward, best_time = speed._grad_over_forward, speed.best_time
 
-    def fake(horizon_s, batch, checkpoint_every, repeats):
-        calls.append((horizon_s, batch, checkpoint_every, repeats))
-        return {"ratio": 2.0, "forward_s": 1.0, "both_s": 2.0, "mem_mb": 100.0}
+    def timed(fn, *args, repeats):
+        seconds = best_time(fn, *args, repeats=repeats)
+        timings[-1].append((fn, args, repeats, seconds))
+        return seconds
 
-    monkeypatch.setattr(tune, "_grad_over_forward", fake)
-    monkeypatch.setattr(tune, "_peak_rss_subprocess", lambda *a: 500.0)
-    keys = speed.bench_keys()
-    assert calls == [(1.0, 256, 50, 3), (10.0, 256, 50, 3)]
-    for key in ("tune_grad_over_forward", "tune_grad_over_forward_10s", "tune_peak_mem_mb"):
-        assert keys[key] == pytest.approx({"tune_peak_mem_mb": 100.0}.get(key, 2.0))
+    def smaller(horizon_s, batch, checkpoint_every, repeats):
+        timings.append([])
+        result = grad_over_forward(horizon_s / 10, 8, checkpoint_every, repeats)
+        measured.append(((horizon_s, batch, checkpoint_every, repeats), result))
+        return result
+
+    monkeypatch.setattr(speed, "_grad_over_forward", smaller)
+    monkeypatch.setattr(speed, "best_time", timed)
+    keys = speed.bench_keys(quick=True)
+
+    # What the quick profile declares and measures: 1 s and 2 s at batch 64, best of 1,
+    # the tuner's checkpointing; no subprocess in quick mode.
+    checkpoint = tune.PROFILES["default"].checkpoint_every
+    assert [call for call, _ in measured] == [(1.0, 64, checkpoint, 1), (2.0, 64, checkpoint, 1)]
+    assert keys["tune_batch_size"] == 64 and keys["tune_long_horizon_s"] == 2.0
+    assert keys["tune_checkpoint_every"] == checkpoint and keys["tune_dtype"] == "float64"
+    assert keys["tune_peak_rss_mb"] is None and keys["tune_peak_rss_method"] is None
     assert "memory analysis" in keys["tune_peak_mem_method"]
-    assert keys["tune_peak_rss_mb"] == 500.0 and "subprocess" in keys["tune_peak_rss_method"]
+    suffixes = {"": measured[0][1], "_10s": measured[1][1]}
+    for suffix, result in suffixes.items():
+        (forward, args, _, t_forward), (both, args_both, _, t_both) = timings.pop(0)
+        # One batch (the same argument objects), two programs.
+        assert all(a is b for a, b in zip(args, args_both, strict=True)) and both is not forward
+        assert keys[f"tune_forward{suffix}_s"] == t_forward > 0
+        assert keys[f"tune_value_and_grad{suffix}_s"] == t_both > 0
+        ratio = keys[f"tune_grad_over_forward{suffix}"]
+        assert ratio == result["ratio"] and math.isfinite(ratio) and ratio > 0
+    # Memory (XLA's analysis: deterministic, not a timing). The long horizon holds more
+    # than the short one; at least its inputs and one plant state per checkpointed chunk
+    # (what reverse mode keeps between chunks), at most its inputs and the plant state at
+    # every sample, the least that reverse mode without checkpoints would hold
+    # (measured: 1.35 MB against 0.60–4.19 MB here; 9.56 MB without checkpoints).
+    short, long = (result["mem_mb"] for result in suffixes.values())
+    assert keys["tune_peak_mem_mb"] == long > short
+    state, arguments, n_samples = _state_and_argument_bytes(0.2, 8)
+    assert arguments + n_samples // checkpoint * state <= long * 2**20
+    assert long * 2**20 <= arguments + n_samples * state
 
 
 def test_peak_rss_subprocess():
-    assert 50 < speed._peak_rss_subprocess(0.01, 2, 50) < 4000
+    """The peak RSS of a fresh Python running one value-and-grad exceeds that of a fresh
+    Python that only builds the same batch (measured the same way) by at least the
+    compiled value-and-grad's memory: the figure holds the run, not only the interpreter
+    and JAX. No upper bound: the rest is XLA's compiler and runtime, with no independent
+    estimate to hold it to."""
+    rss = speed._peak_rss_subprocess(0.1, 8, 50)
+    baseline = float(
+        fresh_python(
+            "import jax; jax.config.update('jax_enable_x64', True)\n"
+            "from train.learners.speed import _bench_problem\n"
+            "robust, gains = _bench_problem(0.1, 8)\n"
+            "import re\n"
+            "print(int(re.search(r'VmHWM:\\s+(\\d+) kB', open('/proc/self/status').read())"
+            ".group(1)) / 1024)\n",
+            "baseline subprocess",
+        )
+    )
+    robust, gains = speed._bench_problem(0.1, 8)
+    parametrisation = EMCTuning()
+    both = jax.jit(jax.value_and_grad(make_loss(parametrisation, gains, checkpoint_every=50)))
+    compiled = both.lower(parametrisation.init(gains), robust).compile()
+    assert rss >= baseline + compiled_memory_mb(compiled)
 
 
 def test_devices_flag_works_after_jax_is_imported():
