@@ -188,7 +188,7 @@ def test_peak_rss_subprocess():
     baseline = float(
         fresh_python(
             "import jax; jax.config.update('jax_enable_x64', True)\n"
-            "from train.learners.speed import _bench_problem\n"
+            f"from {speed.__name__} import _bench_problem\n"
             "robust, gains = _bench_problem(0.1, 8)\n"
             "import re\n"
             "print(int(re.search(r'VmHWM:\\s+(\\d+) kB', open('/proc/self/status').read())"
