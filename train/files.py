@@ -126,7 +126,9 @@ def _json_type(value: Any) -> str:
     return _JSON_TYPES.get(type(value), type(value).__name__)
 
 
-def expect(value: Any, kind: type | tuple[type, ...], where: str, fields: Sequence[str] = ()) -> Any:
+def expect(
+    value: Any, kind: type | tuple[type, ...], where: str, fields: Sequence[str] = ()
+) -> Any:
     """`value` (at `where` in a JSON document, e.g. "sets['paper_circle'][0]") if it is
     of `kind` (for an object, with every key of `fields`); otherwise raise the error that
     `read_json`'s `validate` turns into a `FileFormatError`. An int is a float here, a

@@ -81,7 +81,6 @@ def sweep_points(args) -> list[tuple[float, float, float]]:
     if min(weightings) <= 0 or min(saturations) <= 0 or min(errors) <= -1:
         raise SystemExit("error: λ and saturations must be > 0 and frequency errors > -1")
     if args.random:
-
         rng = np.random.default_rng(args.seed)
         log_w = rng.uniform(math.log(min(weightings)), math.log(max(weightings)), args.random)
         sat = rng.uniform(min(saturations), max(saturations), args.random)
@@ -199,7 +198,6 @@ def _progress(total: int, done: int, quiet: bool):
     bar = None
     if not quiet:
         try:
-
             bar = tqdm(total=total, initial=done, unit="chunk", desc="sweep")
         except ImportError:
             bar = None

@@ -357,7 +357,9 @@ def main(argv: list[str] | None = None) -> int:
     if rejected:
         print("\nrejected steps:\n" + "\n".join(rejected))
     if args.json:
-        write_text(Path(args.json), json.dumps(held_out_json(table), indent=1, allow_nan=False) + "\n")
+        write_text(
+            Path(args.json), json.dumps(held_out_json(table), indent=1, allow_nan=False) + "\n"
+        )
     print(
         f"\ngains → {path}; loss curve → {curve}; table → {out.parent / 'table.md'}; "
         f"runtime {elapsed:.1f} s (optimisation {tune_s:.1f} s), flexjax {flexjax.__version__}"

@@ -33,7 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="default", choices=sorted(PROFILES))
     p.add_argument("--previews", type=int, nargs="+", default=list(PREVIEWS))
     p.add_argument("--efforts", type=float, nargs="+", default=list(FF_EFFORTS))
-    p.add_argument("--artefact", default=str(families.tuned_ff_path(testset.CURRENT)), help="read and write (default %(default)s)")
+    p.add_argument(
+        "--artefact",
+        default=str(families.tuned_ff_path(testset.CURRENT)),
+        help="read and write (default %(default)s)",
+    )
     p.add_argument("--retune", action="store_true", help="tune again instead of reading")
     p.add_argument(
         "--evaluate", action="store_true",
@@ -72,7 +76,6 @@ def main(argv: list[str] | None = None) -> int:
                 f"{e['seconds']:.0f} s"
             )
     if args.evaluate:
-
         log("building the test suite ...")
         test = make_suite(HarnessConfig(**profiles.suite_sizes(args.quick_suite)))
         candidates = {}

@@ -102,8 +102,10 @@ MISSING = {
 }
 CORRUPTIONS = {
     "truncated": (_truncate, "truncated: the JSON ends unfinished after line"),
-    "wrong top-level type": (lambda path: path.write_text("[1, 2]\n"),
-                             "the top level is an array, not an object"),  # fmt: skip
+    "wrong top-level type": (
+        lambda path: path.write_text("[1, 2]\n"),
+        "the top level is an array, not an object",
+    ),  # fmt: skip
     "wrong format tag": (lambda path: _edit(path, _retag), "format tag 'something-else', expected"),
     "missing field": (None, None),
 }

@@ -34,7 +34,10 @@ from train.learners import speed
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tune")
     gains, table = out / "gains.json", out / "held_out.json"
-    assert tune_command.main(["--quick", "--out", str(gains), "--json", str(table), "--no-progress"]) == 0
+    assert (
+        tune_command.main(["--quick", "--out", str(gains), "--json", str(table), "--no-progress"])
+        == 0
+    )
     return out, gains, json.loads(table.read_text())
 
 
@@ -228,7 +231,9 @@ def test_devices_flag_too_late_is_an_error(monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # restored afterwards
     wanted = len(jax.devices()) + 1
     out = str(tmp_path / "gains.json")
-    assert tune_command.main(["--quick", "--devices", str(wanted), "--out", out, "--no-progress"]) == 2
+    assert (
+        tune_command.main(["--quick", "--devices", str(wanted), "--out", out, "--no-progress"]) == 2
+    )
     assert f"--devices {wanted}: JAX runs with" in capsys.readouterr().err
     assert tune_command.main(["--quick", "--devices", "-1", "--out", out]) == 2
 

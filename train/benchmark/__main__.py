@@ -77,11 +77,13 @@ def _json_ready(value: Any) -> Any:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=COMMAND, description=__doc__.split("\n")[0]
-    )
+    p = argparse.ArgumentParser(prog=COMMAND, description=__doc__.split("\n")[0])
     p.add_argument("--out", default=DEFAULT_OUT, help="output folder (default %(default)s)")
-    p.add_argument("--quick", action="store_true", help="CI profile: small sets, quick knob grids, the committed artefacts")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="CI profile: small sets, quick knob grids, the committed artefacts",
+    )
     p.add_argument(
         "--agents", default=DEFAULT_AGENTS, help="folder of train.rl runs, <algo>/model.zip"
     )
@@ -101,7 +103,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-rl", action="store_true", help="skip the RL agents")
     p.add_argument("--no-plots", action="store_true")
     return p
-
 
 
 def _log(*parts: Any) -> None:
@@ -148,7 +149,9 @@ def _agents(
     trained_here = False
     if not agents:
         log(f"no agent in {args.agents}/: a short PPO training run ...")
-        path = train("ppo", out / "agents" / "ppo", quick=args.quick, timesteps=args.train_timesteps)
+        path = train(
+            "ppo", out / "agents" / "ppo", quick=args.quick, timesteps=args.train_timesteps
+        )
         agents, trained_here = {"ppo": [Path(path)]}, True
     seeds, rl_meta = rl_candidates(agents, log)
     return seeds, rl_meta, trained_here

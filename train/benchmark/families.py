@@ -80,10 +80,6 @@ LQG_FORCE_NOISE = 1e-4
 LQG_MULTIPLIERS = tuple(float(x) for x in np.logspace(2.0, -3.0, 21))
 
 
-
-
-
-
 def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
     """`ff_emc` at scale κ: κ × the model-based canceller of modes 1 … `r_ff`
     (`flexjax.control.feedforward`, from each member's planned motion and the nominal
@@ -91,7 +87,6 @@ def feedforward_family(suite: Any, r_ff: int = 3) -> Callable[[float], Any]:
     the paper's λ; returns κ → the `train.harness.Classical`. κ = 1 cancels the modelled
     forcing; smaller κ spend less voltage, which traces the family's front. The members'
     plans are built once per set."""
-
 
     feedback = lambda_candidate(suite, "paper_emc", SIMULATION_WEIGHTING)
     plans: dict[str, Any] = {}
@@ -141,7 +136,6 @@ def lqg_family(
     motion (samples n … n+P).
     Returns e → the `train.harness.Classical`. The model (one compilation of the
     kernel's period map) and the members' forcing are built once."""
-
 
     c = suite.nominal
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)  # the filter needs σ > 0
@@ -204,7 +198,6 @@ def lqg_allocated_family(
     allocation of voltage between members rather than the controller.
     `problems`: a shared `nominal_problems(suite)` (None: built here)."""
 
-
     c = suite.nominal
     sensor_noise = max(float(suite.config.sensor_noise), 1e-4)
     model = lqg_model(c, None, suite.config.weights)
@@ -248,7 +241,6 @@ def horizon_families(
     Returns name → (μ → `train.harness.Classical`, privileged). Each member's problem
     (the kernel's period maps along its nominal drive) is built once per set
     (`problems`: a shared `nominal_problems(suite)`; None: built here)."""
-
 
     c = suite.nominal
     weights = suite.config.weights

@@ -24,7 +24,6 @@ def _save_figure(fig: Any, path: Path) -> None:
 
 def _plots(out: Path, suite: Any, evaluation: Any, table: dict, shown: list[str]) -> list[Path]:
 
-
     paths = []
     keys = [k for k in TABLE_KEYS if k not in ("peak_residual_mm", "vib_energy")]
     names = list(table)

@@ -190,7 +190,9 @@ def score(
     except ValueError as error:  # e.g. actions of the wrong shape: say whose
         raise ValueError(f"candidate {name!r}: {error}") from error
     except Exception as error:  # the candidate's own code raised (the reference ran before)
-        raise ValueError(f"candidate {name!r} raised while being scored: {_one_line(error)}") from error
+        raise ValueError(
+            f"candidate {name!r} raised while being scored: {_one_line(error)}"
+        ) from error
     checked = compare.check_above_floor(runs, bounds, name)
     rows = []
     for point in fronts.points_of(name, float("nan"), runs, bounds):

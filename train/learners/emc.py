@@ -334,9 +334,6 @@ def write_loss_curve(result, path: Path, title: str) -> Path:
     return path
 
 
-
-
-
 TUNING_SEED = 0  # of the sampler's train and validation splits (the harness draws the test split)
 
 

@@ -251,9 +251,15 @@ def ff_emc_losses(
     mean((V_a,n / V_ref)²) — the kernel's own sum to round-off."""
     fir, gains = tuning.controller_params(params, canceller, base, data.features)
     return controller_losses(
-        fir_with_feedback(modal_feedback), (fir, gains), (fir.init_state(), gains.init_state()),
-        data.batch, weights, controller_axes=_controller_axes(tuning), noise=data.noise,
-        effort=weights.effort if effort is None else effort, checkpoint_every=checkpoint_every,
+        fir_with_feedback(modal_feedback),
+        (fir, gains),
+        (fir.init_state(), gains.init_state()),
+        data.batch,
+        weights,
+        controller_axes=_controller_axes(tuning),
+        noise=data.noise,
+        effort=weights.effort if effort is None else effort,
+        checkpoint_every=checkpoint_every,
     )
 
 

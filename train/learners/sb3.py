@@ -209,7 +209,6 @@ def _adapter() -> type:
 
 def _make_venv(n_envs: int, env_kwargs: dict[str, Any], held_out: bool) -> Any:
 
-
     cls = _adapter() if held_out else FlexPPMSB3VecEnv
     # VecMonitor below VecNormalize: episode returns are logged in raw reward units.
     return VecMonitor(cls(num_envs=n_envs, env_id=ENV_ID, **env_kwargs))
@@ -334,7 +333,6 @@ def _new_model(
     if hyperparameters.get("lr_schedule", "constant") == "linear":
         kwargs["learning_rate"] = _Linear(kwargs["learning_rate"])
     if "action_noise_sigma" in hyperparameters:
-
         n = venv.action_space.shape[0]
         sigma = hyperparameters["action_noise_sigma"]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(n), np.full(n, sigma))
@@ -397,7 +395,6 @@ def _save_model(model: Any, path: Path) -> None:
 
 
 def _versions() -> dict[str, str]:
-
 
     return {
         "python": platform.python_version(),

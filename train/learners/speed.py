@@ -3,7 +3,6 @@ pass and memory, the functional environment against the plant, the analytic poli
 gradient over the forward pass; each a ratio against a baseline run in the same process.
 `all_keys` adds the plant's and the environments' keys."""
 
-
 from __future__ import annotations
 
 import math
@@ -139,12 +138,6 @@ def _peak_rss_subprocess(horizon_s: float, batch: int, checkpoint_every) -> floa
     )
 
     return float(fresh_python(code, "memory subprocess"))
-
-
-
-
-
-
 
 
 APG_BATCH = 256
